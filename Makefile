@@ -1,0 +1,20 @@
+# Every user-facing target runs setup first; setup is idempotent and returns at once when nothing changed.
+PY := .venv/bin/python
+CLI := .venv/bin/ms-imagine
+
+.PHONY: setup test quickstart bench clean-venv
+
+setup:
+	@bash setup.sh
+
+test: setup
+	$(PY) -m pytest
+
+quickstart: setup
+	$(CLI) quickstart
+
+bench: setup
+	bash .ci/bench
+
+clean-venv:
+	rm -rf .venv
