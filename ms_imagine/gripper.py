@@ -106,10 +106,15 @@ def gripper_cloud() -> np.ndarray:
 
 def write_gripper_cloud(path: Path = ASSET) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npy")
+    cloud = sample_gripper_cloud()  # before the temporary file exists, so a failure leaves nothing behind
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".gripper-", suffix=".npy")
     os.close(fd)
-    np.save(tmp, sample_gripper_cloud())
-    os.replace(tmp, path)
+    try:
+        np.save(tmp, cloud)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
     return path
 
 

@@ -1,0 +1,389 @@
+"""Shared base of the ms-imagine tasks: table + Panda, RLBench-like cameras, segmentation roles, language,
+key-frames with ground-truth gripper poses, and RLBench-style success helpers (DetectedCondition, NothingGrasped).
+
+A new task subclasses :class:`ImagineTaskEnv` and implements (everything batched over ``num_envs``):
+
+- ``INSTRUCTIONS``: episode instruction templates (``str.format`` fields come from ``instruction_fields``);
+- ``KEYFRAMES``: the (pick, preplace, place) :class:`Keyframe` sequence; its ``instruction`` may use the same fields;
+- ``_load_task(options)``: build the actors; set ``self.moved_object`` (the actor of role "b");
+- ``_initialize_task(env_idx, options)``: place them, drawing numbers only from ``self._batched_episode_rng[env_idx]``;
+- ``role_entities()``: ``{"a": [placement actors/links], "b": [moved actors/links]}``;
+- ``grasp_pose()``: batched world TCP pose of the pick key-frame;
+- ``object_goal_pose()``: batched world pose of ``moved_object`` at the place key-frame
+  (``object_preplace_pose()`` defaults to it raised by ``PREPLACE_HEIGHT``);
+- ``_goal_detected()``: (B,) bool, the task's DetectedCondition (use ``points_in_box`` / ``points_in_cylinder``).
+
+Optional: ``instruction_fields(i)``, ``_camera_configs()``, ``REQUIRE_RELEASE`` (NothingGrasped in success),
+``PREPLACE_HEIGHT`` / ``object_preplace_pose()``, ``PLACE_CLEARANCE`` (release height above the goal),
+``off_goal_offsets()`` (perturbations the tests expect to fail), ``_extra_metrics()``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Sequence, Union
+
+import numpy as np
+import sapien
+import torch
+from transforms3d.euler import euler2quat
+
+from mani_skill.agents.robots import Panda
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.scene_builder.table import TableSceneBuilder
+from mani_skill.utils.structs import Actor, Link
+from mani_skill.utils.structs.pose import Pose
+
+__all__ = [
+    "Keyframe",
+    "KEYFRAME_KINDS",
+    "ImagineTaskEnv",
+    "ROBOT_BASE_POSE",
+    "collision_mesh",
+    "sample_actor_points",
+    "world_points",
+    "points_in_box",
+    "points_in_cylinder",
+    "detected",
+    "yaw_quat",
+    "tcp_pose_from_axes",
+    "local_to_world",
+]
+
+ROBOT_BASE_POSE = sapien.Pose(p=[-0.615, 0, 0])
+KEYFRAME_KINDS = ("pick", "preplace", "place")
+Entity = Union[Actor, Link]
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """One key-frame of a task: which action it is, which roles' clouds it is conditioned on, and its language.
+
+    kind: "pick" (roles ("gripper", "b")), "preplace" or "place" (roles ("a", "b")).
+    instruction: per-step text, e.g. "pick up the phone"; may hold ``{fields}`` until formatted by the env.
+    """
+
+    kind: Literal["pick", "preplace", "place"]
+    roles: tuple[str, str]
+    instruction: str
+
+    def __post_init__(self):
+        if self.kind not in KEYFRAME_KINDS:
+            raise ValueError(f"Keyframe.kind must be one of {KEYFRAME_KINDS}; got {self.kind!r}")
+        if len(self.roles) != 2:
+            raise ValueError(f"Keyframe.roles must be a pair; got {self.roles!r}")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Success helpers (batched, torch)
+
+
+def collision_mesh(entity: Entity, world: bool = False):
+    """trimesh of the collision shapes of an Actor / Link (sub-scene 0), in its own frame (or the world frame).
+
+    Unlike mani_skill's get_component_meshes, cylinders and capsules are laid along their local x axis, as PhysX
+    defines them (trimesh builds them along z). Returns None for an entity without shapes.
+    """
+    import sapien.physx as physx
+    import trimesh
+
+    obj = entity._objs[0]
+    comp = obj.find_component_by_type(physx.PhysxRigidBaseComponent) if hasattr(obj, "find_component_by_type") else obj
+    z_to_x = trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0])
+    meshes = []
+    for g in comp.get_collision_shapes():
+        if isinstance(g, physx.PhysxCollisionShapeBox):
+            m = trimesh.creation.box(extents=2 * np.asarray(g.half_size))
+        elif isinstance(g, physx.PhysxCollisionShapeCylinder):
+            m = trimesh.creation.cylinder(radius=g.radius, height=2 * g.half_length, sections=24)
+            m.apply_transform(z_to_x)
+        elif isinstance(g, physx.PhysxCollisionShapeCapsule):
+            m = trimesh.creation.capsule(height=2 * g.half_length, radius=g.radius)
+            m.apply_transform(z_to_x)
+        elif isinstance(g, physx.PhysxCollisionShapeSphere):
+            m = trimesh.creation.icosphere(radius=g.radius)
+        elif isinstance(g, (physx.PhysxCollisionShapeConvexMesh, physx.PhysxCollisionShapeTriangleMesh)):
+            m = trimesh.Trimesh(vertices=np.asarray(g.vertices) * np.asarray(g.scale), faces=g.get_triangles())
+        else:  # planes
+            continue
+        m.apply_transform(g.get_local_pose().to_transformation_matrix())
+        meshes.append(m)
+    if not meshes:
+        return None
+    mesh = trimesh.util.concatenate(meshes)
+    if world:
+        mesh.apply_transform(entity.pose.sp.to_transformation_matrix())
+    return mesh
+
+
+def sample_actor_points(actor: Entity, n: int = 512, seed: int = 0) -> torch.Tensor:
+    """(n, 3) float32 points sampled uniformly on the collision surface of ``actor`` (sub-scene 0), actor frame.
+
+    Call once at load; the points are rigid with the actor, so ``world_points`` moves them with its pose.
+    """
+    import trimesh
+
+    mesh = collision_mesh(actor)
+    if mesh is None:
+        raise ValueError(f"actor {actor.name!r} has no collision shapes to sample")
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return torch.as_tensor(np.asarray(pts), dtype=torch.float32)
+
+
+def world_points(pose: Pose, local_points: torch.Tensor) -> torch.Tensor:
+    """Batched pose (B) x (N, 3) object-frame points -> (B, N, 3) world points."""
+    T = pose.to_transformation_matrix()  # (B, 4, 4)
+    pts = local_points.to(T.device, T.dtype)
+    return pts @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+
+
+def _to_sensor(points: torch.Tensor, sensor: Pose) -> torch.Tensor:
+    T = sensor.to_transformation_matrix()
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    return (points - t[:, None]) @ R  # R^T (p - t), row-vector form
+
+
+def points_in_box(points: torch.Tensor, sensor: Pose, half_xy: Sequence[float], z_range: Sequence[float]):
+    """(B, N, 3) world points -> (B, N) bool: inside the box |x| <= hx, |y| <= hy, z0 <= z <= z1 of the sensor frame
+    (RLBench proximity sensor: z measured from the sensor origin along its z axis)."""
+    q = _to_sensor(points, sensor)
+    return (q[..., 0].abs() <= half_xy[0]) & (q[..., 1].abs() <= half_xy[1]) & (q[..., 2] >= z_range[0]) & (
+        q[..., 2] <= z_range[1]
+    )
+
+
+def points_in_cylinder(points: torch.Tensor, sensor: Pose, radius: float, z_range: Sequence[float]):
+    """(B, N, 3) world points -> (B, N) bool: inside the cylinder of ``radius`` around the sensor z axis,
+    z0 <= z <= z1."""
+    q = _to_sensor(points, sensor)
+    return (q[..., :2].norm(dim=-1) <= radius) & (q[..., 2] >= z_range[0]) & (q[..., 2] <= z_range[1])
+
+
+def detected(inside: torch.Tensor, mode: Union[str, float] = "any") -> torch.Tensor:
+    """(B, N) inside-mask -> (B,) bool. mode "any" (RLBench DetectedCondition), "all", or a fraction in (0, 1]."""
+    if mode == "any":
+        return inside.any(dim=-1)
+    if mode == "all":
+        return inside.all(dim=-1)
+    return inside.float().mean(dim=-1) >= float(mode)
+
+
+def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
+    """(B,) yaw angles about world z -> (B, 4) wxyz quaternions."""
+    half = yaw / 2
+    z = torch.zeros_like(half)
+    return torch.stack([torch.cos(half), z, z, torch.sin(half)], dim=-1)
+
+
+def tcp_pose_from_axes(approach: torch.Tensor, closing: torch.Tensor, center: torch.Tensor) -> Pose:
+    """Batched Panda TCP pose (as ``agent.build_grasp_pose``): z = approach, y = closing (orthogonalised),
+    x = y cross z. Inputs (B, 3) world vectors; returns a batched Pose."""
+    from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion
+
+    z = approach / approach.norm(dim=-1, keepdim=True)
+    y = closing - (closing * z).sum(-1, keepdim=True) * z
+    y = y / y.norm(dim=-1, keepdim=True)
+    x = torch.cross(y, z, dim=-1)
+    R = torch.stack([x, y, z], dim=-1)
+    return Pose.create_from_pq(center, matrix_to_quaternion(R))
+
+
+def local_to_world(frame: Pose, p_local, q_local=None) -> Pose:
+    """frame (batched) * Pose(p_local, q_local); p_local (3,) or (B, 3)."""
+    dev = frame.raw_pose.device
+    p = torch.as_tensor(p_local, dtype=torch.float32, device=dev).expand(frame.raw_pose.shape[0], 3)
+    if q_local is None:
+        q = torch.tensor([1.0, 0, 0, 0], device=dev).expand(p.shape[0], 4)
+    else:
+        q = torch.as_tensor(q_local, dtype=torch.float32, device=dev).expand(p.shape[0], 4)
+    return frame * Pose.create_from_pq(p, q)
+
+
+def _pose_where(mask: torch.Tensor, a: Pose, b: Pose) -> Pose:
+    return Pose.create(torch.where(mask[:, None], a.raw_pose, b.raw_pose))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class ImagineTaskEnv(BaseEnv):
+    """Base of all ms-imagine tasks (see the module docstring for what a subclass implements).
+
+    Public state per episode: ``instruction`` (list[str], one per sub-env), ``keyframes(i)``,
+    ``keyframe_tcp_poses()``, ``role_entities()``, ``role_segmentation_ids()``.
+    """
+
+    SUPPORTED_ROBOTS = ["panda"]
+    SUPPORTED_REWARD_MODES = ["sparse", "none"]
+    agent: Panda
+
+    INSTRUCTIONS: tuple[str, ...] = ()
+    KEYFRAMES: tuple[Keyframe, ...] = ()
+    REQUIRE_RELEASE: bool = True  # NothingGrasped is part of success
+    PREPLACE_HEIGHT: float = 0.10  # m, default preplace = goal raised along world z
+    PLACE_CLEARANCE: float = 0.0  # m, the place key-frame holds the object this far above its goal (release drop)
+    PREPLACED_TOL: float = 0.025  # m, progress key "preplaced": object within this of the preplace pose
+    CAMERA_UIDS: tuple[str, ...] = ("front", "left_shoulder", "right_shoulder", "wrist")  # keep in step with _camera_configs
+
+    moved_object: Actor  # role "b": set in _load_task
+
+    def __init__(self, *args, robot_uids="panda", camera_size: int = 128, robot_init_qpos_noise: float = 0.02, **kwargs):
+        if int(camera_size) <= 0:
+            raise ValueError(f"camera_size must be a positive int; got {camera_size}")
+        self.camera_size = int(camera_size)
+        self.robot_init_qpos_noise = robot_init_qpos_noise
+        self.instruction: list[str] = []
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    # ----------------------------------------------------------------------------------------------- sensors
+    def _camera_configs(self) -> list[CameraConfig]:
+        """RLBench-like front / left_shoulder / right_shoulder / wrist cameras. Override for other rigs."""
+        s = self.camera_size
+        target = [-0.05, 0.0, 0.05]
+        return [
+            CameraConfig("front", sapien_utils.look_at([0.75, 0.0, 0.62], target), s, s, 0.9, 0.01, 3.0),
+            CameraConfig("left_shoulder", sapien_utils.look_at([-0.5, 0.42, 0.62], target), s, s, 1.0, 0.01, 3.0),
+            CameraConfig("right_shoulder", sapien_utils.look_at([-0.5, -0.42, 0.62], target), s, s, 1.0, 0.01, 3.0),
+            CameraConfig(
+                "wrist",
+                sapien.Pose([0.035, 0, 0.036], euler2quat(0, -np.pi / 2, np.pi)),
+                s,
+                s,
+                1.2,
+                0.01,
+                3.0,
+                mount=self.agent.robot.links_map["panda_hand"],
+            ),
+        ]
+
+    @property
+    def _default_sensor_configs(self):
+        return self._camera_configs()
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at([0.45, 0.6, 0.55], [-0.05, 0.0, 0.05])
+        return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 10.0)
+
+    # ----------------------------------------------------------------------------------------------- scene
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, ROBOT_BASE_POSE)
+
+    def _load_scene(self, options: dict):
+        self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
+        self.table_scene.build()
+        self._load_task(options)
+        if getattr(self, "moved_object", None) is None:
+            raise NotImplementedError(f"{type(self).__name__}._load_task must set self.moved_object")
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        with torch.device(self.device):
+            self.table_scene.initialize(env_idx)
+            self._initialize_task(env_idx, options)
+            self._draw_instructions(env_idx)
+
+    def _draw_instructions(self, env_idx: torch.Tensor):
+        if not self.INSTRUCTIONS:
+            raise NotImplementedError(f"{type(self).__name__}.INSTRUCTIONS is empty")
+        if len(self.instruction) != self.num_envs:
+            self.instruction = [""] * self.num_envs
+        idx = self._batched_episode_rng[env_idx].randint(0, len(self.INSTRUCTIONS))
+        for i, k in zip(env_idx.tolist(), np.atleast_1d(idx).tolist()):
+            self.instruction[i] = self.INSTRUCTIONS[k].format(**self.instruction_fields(i))
+
+    # ----------------------------------------------------------------------------------------------- task API
+    def _load_task(self, options: dict):
+        raise NotImplementedError
+
+    def _initialize_task(self, env_idx: torch.Tensor, options: dict):
+        raise NotImplementedError
+
+    def role_entities(self) -> dict[str, list[Entity]]:
+        """{"a": placement actors/links, "b": moved actors/links}."""
+        raise NotImplementedError
+
+    def instruction_fields(self, i: int) -> dict:
+        """Template fields of sub-env i (e.g. {"slot": "left"}); default none."""
+        return {}
+
+    def keyframes(self, i: int = 0) -> list[Keyframe]:
+        """The key-frame sequence of sub-env i with per-step instructions formatted."""
+        f = self.instruction_fields(i)
+        return [Keyframe(k.kind, k.roles, k.instruction.format(**f)) for k in self.KEYFRAMES]
+
+    def grasp_pose(self) -> Pose:
+        """Batched world TCP pose of the pick key-frame, from the current object pose."""
+        raise NotImplementedError
+
+    def object_goal_pose(self) -> Pose:
+        """Batched world pose of moved_object at the place key-frame."""
+        raise NotImplementedError
+
+    def object_preplace_pose(self) -> Pose:
+        """Batched world pose of moved_object at the preplace key-frame (default: goal raised PREPLACE_HEIGHT)."""
+        g = self.object_goal_pose()
+        return Pose.create_from_pq(g.p + torch.tensor([0.0, 0.0, self.PREPLACE_HEIGHT], device=self.device), g.q)
+
+    def _goal_detected(self) -> torch.Tensor:
+        """(B,) bool: the task's RLBench DetectedCondition(s)."""
+        raise NotImplementedError
+
+    def off_goal_offsets(self) -> list[np.ndarray]:
+        """World-frame offsets (m) of the goal pose at which success must be False (used by the tests)."""
+        return [np.array([0.0, 0.0, 0.03])]
+
+    def _extra_metrics(self) -> dict:
+        return {}
+
+    # ----------------------------------------------------------------------------------------------- key-frame GT
+    def object_in_tcp(self) -> Pose:
+        """Batched pose of moved_object in the TCP frame: the actual one where it is grasped, else the one the
+        pick key-frame would give (object pose relative to grasp_pose())."""
+        obj = self.moved_object.pose
+        held = self.agent.is_grasping(self.moved_object)
+        actual = self.agent.tcp.pose.inv() * obj
+        planned = self.grasp_pose().inv() * obj
+        return _pose_where(held, actual, planned)
+
+    def keyframe_tcp_poses(self) -> dict[str, Pose]:
+        """Ground-truth world TCP poses {"pick", "preplace", "place"} (batched) from the simulator state: pick is the
+        grasp pose; preplace / place keep the object rigid in the gripper (current grasp) at its target poses (the
+        place one PLACE_CLEARANCE above the goal)."""
+        obj_in_tcp_inv = self.object_in_tcp().inv()
+        goal = self.object_goal_pose()
+        lift = torch.tensor([0.0, 0.0, self.PLACE_CLEARANCE], device=self.device)
+        return {
+            "pick": self.grasp_pose(),
+            "preplace": self.object_preplace_pose() * obj_in_tcp_inv,
+            "place": Pose.create_from_pq(goal.p + lift, goal.q) * obj_in_tcp_inv,
+        }
+
+    # ----------------------------------------------------------------------------------------------- segmentation
+    def role_segmentation_ids(self) -> dict[str, torch.Tensor]:
+        """{role: (B, K) int per-scene segmentation ids of that role's actors/links}."""
+        out = {}
+        for role, ents in self.role_entities().items():
+            out[role] = torch.stack([e.per_scene_id.to(self.device) for e in ents], dim=-1)
+        return out
+
+    # ----------------------------------------------------------------------------------------------- success
+    def evaluate(self) -> dict:
+        grasped = self.agent.is_grasping(self.moved_object)
+        in_goal = self._goal_detected()
+        pre = self.object_preplace_pose()
+        preplaced = torch.linalg.norm(self.moved_object.pose.p - pre.p, dim=-1) <= self.PREPLACED_TOL
+        success = in_goal & ~grasped if self.REQUIRE_RELEASE else in_goal
+        out = dict(success=success, grasped=grasped, preplaced=preplaced, in_goal=in_goal)
+        out.update(self._extra_metrics())
+        return out
+
+    def compute_sparse_reward(self, obs, action, info):
+        return info["success"].float()
+
+    def _get_obs_extra(self, info: dict):
+        obs = dict(tcp_pose=self.agent.tcp.pose.raw_pose)
+        if self.obs_mode_struct.use_state:
+            obs.update(obj_pose=self.moved_object.pose.raw_pose, goal_pose=self.object_goal_pose().raw_pose)
+        return obs
