@@ -94,6 +94,11 @@ class ExecConfig:
     """model the grasped object (its oriented bounding box) as attached to the hand while transporting"""
     place_linear: bool = True
     """preplace -> place as a straight screw motion without collision checks (contact is intended)"""
+    release: bool = True
+    """open the gripper at the place key-frame and retreat; False keeps holding the object there (e.g. pouring)"""
+    hold_steps: int = 0
+    """env steps to stay still at the end (after the retreat, or at the place pose without release), so that the scene
+    comes to rest before success is read"""
 
 
 @dataclass
@@ -360,6 +365,9 @@ class KeyframeExecutor:
         if not ok:
             return False
         self.keyframe_steps["place"] = self.steps
+        if not self.cfg.release:
+            self._hold()
+            return True
         self.solver.hold_gripper(self.solver.OPEN, self.cfg.gripper_steps)
         retreat = self.base.agent.tcp.pose.sp * sapien.Pose([0, 0, -self.cfg.retreat_dist])
         if not self._move("retreat", retreat, collide=False, linear_only=True):
@@ -367,7 +375,13 @@ class KeyframeExecutor:
             self.failed_stage = None
             if not self._move("retreat", up, collide=False, linear_only=True):
                 return False
+        self._hold()
         return True
+
+    def _hold(self):
+        """Stay still for cfg.hold_steps env steps (gripper as it is)."""
+        if self.cfg.hold_steps > 0:
+            self.solver.hold_gripper(self.solver.gripper_state, self.cfg.hold_steps)
 
     def result(self) -> ExecResult:
         info = self.solver.last_info or self.base.get_info()

@@ -7,6 +7,7 @@ tests/test_tasks.py run over ALL_TASKS.
 from .base import ImagineTaskEnv, Keyframe  # noqa: F401
 from .phone_on_base import PhoneOnBaseEnv  # noqa: F401
 from .stack_wine import StackWineEnv  # noqa: F401
+from .pick_part import PickPartEnv  # noqa: F401
 
 RLBENCH_TASKS: list[str] = [
     "PhoneOnBase-v1",
@@ -14,6 +15,8 @@ RLBENCH_TASKS: list[str] = [
 ]
 
 # The paper's tasks beyond RLBench
-OTHER_TASKS: list[str] = []
+OTHER_TASKS: list[str] = [
+    "PickPart-v1",
+]
 
 ALL_TASKS: list[str] = [*RLBENCH_TASKS, *OTHER_TASKS]

@@ -7,7 +7,15 @@ import torch
 
 from ms_imagine import geometry as G
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def float64_default():
+    """These tests run in float64; restore the default so other test modules (the simulator) are unaffected."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def _random_transforms(n, gen):

@@ -106,8 +106,6 @@ def test_success_at_goal_pose_and_not_3cm_off(env):
     base = env.unwrapped
     if not _has_place(base):
         pytest.skip("pick-only task: success needs a grasp, not a pose")
-    if "place" not in [k.kind for k in base.keyframes(0)]:
-        pytest.skip("pick-only task: success needs a grasp, which test_expert_solves_fixed_seed checks")
     env.reset(seed=SEED)
     goal = base.object_goal_pose()
     obj = base.moved_object

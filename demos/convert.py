@@ -1,0 +1,238 @@
+"""`ms-imagine demos convert`: ManiSkill demo trajectories -> an Imagination Policy training set (h5).
+
+    ms-imagine demos convert --traj-path A/trajectory.h5 [--traj-path B/trajectory.h5 ...] -o train.h5 \
+        [--voxel-size 0.004] [--num-points 2048] [--cameras front wrist ...] [--camera-size 128]
+
+For every episode it restores the recorded env state of the first frame, renders the task's cameras once (that is
+the only frame the samples need), segments the roles, and writes one sample per recorded key-frame:
+
+- pick:     P_a = the canonical gripper cloud (ms_imagine.gripper, TCP frame), P_b = the object at the first frame;
+            T_a = I, T_b = TCP_k^-1 . O_k . O_0^-1 (the object as held by the gripper in its canonical frame).
+- preplace / place: P_a = the placement, P_b = the object, both at the first frame;
+            T_a = A_0^-1 (the placement canonicalised with its ground-truth pose), T_b = T_a . O_k . O_0^-1.
+
+Here O_s is the object's recorded pose at step s, A_0 the placement's and TCP_k the gripper's at key-frame step k.
+P_a and P_b are stored as captured (before downsampling); --voxel-size and --num-points are stored as file attrs
+for the Dataset. Several files (tasks) merge into one multi-task file. The output is written atomically.
+
+Bad input (missing or corrupt h5/json, json/h5 mismatch, unknown env id, an episode whose restored state diverges
+from the recording) stops with an error naming the file and the episode; nothing is written.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import tyro
+
+from ms_imagine.geometry import invert_transform, pose_to_matrix
+
+# A restored first frame may differ from the recording by float noise only; anything larger means the task
+# (geometry, randomisation) changed since the demo was recorded.
+DIVERGENCE_TOL = 1e-3  # m
+
+
+class DemoError(RuntimeError):
+    """A demo file or episode cannot be converted; the message names the file and the episode."""
+
+
+@dataclass
+class Args:
+    traj_path: Annotated[list[str], tyro.conf.UseAppendAction]
+    """trajectory .h5 recorded by `ms-imagine demos generate` (repeat the flag for several files / tasks)"""
+    output: Annotated[str, tyro.conf.arg(aliases=["-o"])]
+    """the training-set .h5 to write"""
+    voxel_size: float = 0.004
+    """m, the Dataset's voxel downsampling (stored as a file attr; clouds are stored before downsampling)"""
+    num_points: int = 2048
+    """points per cloud after resampling (stored as a file attr)"""
+    cameras: Optional[list[str]] = None
+    """camera uids to fuse (default: every camera of the task)"""
+    camera_size: int = 128
+    """camera resolution (square) used for rendering"""
+    count: Optional[int] = None
+    """convert at most this many episodes per file"""
+    quiet: bool = False
+    """no progress bar"""
+
+
+@dataclass
+class _Episode:
+    episode_id: int
+    seed: int
+    reset_kwargs: dict
+    keyframes: list = field(default_factory=list)
+
+
+def _load_trajectory(h5_path: Path):
+    """Open and validate a trajectory pair -> (h5 file, json dict, episodes). Errors name the file."""
+    import h5py
+
+    if not h5_path.is_file():
+        raise DemoError(f"{h5_path}: no such trajectory file")
+    js_path = h5_path.with_suffix(".json")
+    if not js_path.is_file():
+        raise DemoError(f"{h5_path}: its json {js_path.name} is missing")
+    try:
+        meta = json.loads(js_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DemoError(f"{js_path}: not valid json ({e})") from e
+    try:
+        h5 = h5py.File(h5_path, "r")
+    except OSError as e:
+        raise DemoError(f"{h5_path}: not a readable HDF5 file ({e})") from e
+    episodes = []
+    for ep in meta.get("episodes", []):
+        name = f"traj_{ep['episode_id']}"
+        where = f"{h5_path} episode {ep['episode_id']}"
+        if name not in h5:
+            h5.close()
+            raise DemoError(f"{where}: listed in {js_path.name} but {name} is not in the h5 (json/h5 mismatch)")
+        if "env_states" not in h5[name]:
+            h5.close()
+            raise DemoError(f"{where}: no env_states (record with record_env_state=True)")
+        if not ep.get("keyframes"):
+            h5.close()
+            raise DemoError(f"{where}: no key-frames in the json (was it recorded by `ms-imagine demos generate`?)")
+        n_states = len(next(iter(h5[name]["env_states"]["actors"].values())))
+        for kf in ep["keyframes"]:
+            if not 0 <= kf["step"] < n_states:
+                h5.close()
+                raise DemoError(f"{where}: key-frame {kf['kind']} at step {kf['step']} is outside its {n_states} states")
+        episodes.append(_Episode(ep["episode_id"], ep.get("episode_seed", ep.get("reset_kwargs", {}).get("seed")),
+                                 ep.get("reset_kwargs", {}) or {}, ep["keyframes"]))
+    if not episodes:
+        h5.close()
+        raise DemoError(f"{js_path}: no episodes")
+    return h5, meta, episodes
+
+
+def _actor_state_error(state: dict, recorded: dict) -> float:
+    """Max position difference (m) over the actors of two state dicts."""
+    worst = 0.0
+    for name, rec in recorded.get("actors", {}).items():
+        cur = state["actors"].get(name)
+        if cur is None:
+            return float("inf")
+        cur = cur.cpu().numpy() if hasattr(cur, "cpu") else np.asarray(cur)
+        worst = max(worst, float(np.abs(np.asarray(cur).reshape(-1)[:3] - np.asarray(rec).reshape(-1)[:3]).max()))
+    return worst
+
+
+def placement_pose(base):
+    """Ground-truth pose of the placement (role "a"): the task's placement_pose() or its first role-"a" entity."""
+    if hasattr(base, "placement_pose"):
+        return base.placement_pose()
+    return base.role_entities()["a"][0].pose
+
+
+def _make_env(env_id: str, meta: dict, camera_size: int):
+    import gymnasium as gym
+
+    kwargs = dict((meta.get("env_info") or {}).get("env_kwargs") or {})
+    for k in ("obs_mode", "render_mode", "num_envs", "sim_backend"):
+        kwargs.pop(k, None)
+    kwargs["camera_size"] = camera_size
+    return gym.make(env_id, obs_mode="rgb+depth+segmentation", render_mode=None, **kwargs)
+
+
+def episode_samples(env, h5_group, ep: _Episode, where: str, cameras=None) -> list[dict]:
+    """Samples (dicts for ms_imagine.dataset.write_training_set) of one episode."""
+    from mani_skill.trajectory.utils import index_dict
+
+    from ms_imagine.gripper import gripper_cloud
+    from ms_imagine.perception import EmptySegmentationError, segment_roles_rgbd
+
+    base = env.unwrapped
+    env.reset(seed=ep.seed, options=ep.reset_kwargs.get("options") or {})
+    states = h5_group["env_states"]
+    first = index_dict(states, 0)
+    err = _actor_state_error(base.get_state_dict(), first)
+    if err > DIVERGENCE_TOL:
+        raise DemoError(f"{where}: the reset state diverges from the recording by {err * 1000:.1f} mm "
+                        f"(task changed since recording, or wrong seed)")
+    base.set_state_dict(first)
+    try:
+        clouds = segment_roles_rgbd(base.get_obs(), env, 0, cameras=cameras)
+    except EmptySegmentationError as e:
+        raise DemoError(f"{where}: {e}") from e
+    obj = base.moved_object
+    O0 = pose_to_matrix(obj.pose)[0].numpy().astype(np.float64)
+    A0 = pose_to_matrix(placement_pose(base))[0].numpy().astype(np.float64)
+    gripper = gripper_cloud()
+    out = []
+    for i, kf in enumerate(ep.keyframes):
+        base.set_state_dict(index_dict(states, kf["step"]))
+        Ok = pose_to_matrix(obj.pose)[0].numpy().astype(np.float64)
+        tcp = pose_to_matrix(base.agent.tcp.pose)[0].numpy().astype(np.float64)
+        recorded_tcp = np.asarray(kf["tcp_pose"][:3])
+        if np.abs(tcp[:3, 3] - recorded_tcp).max() > DIVERGENCE_TOL:
+            raise DemoError(f"{where}: key-frame {kf['kind']} TCP restored {tcp[:3, 3]} but recorded {recorded_tcp}")
+        if kf["kind"] == "pick":
+            pa, Ta = gripper, np.eye(4)
+            Tb = invert_transform(tcp) @ Ok @ invert_transform(O0)
+        else:
+            pa, Ta = clouds["a"], invert_transform(A0)
+            Tb = Ta @ Ok @ invert_transform(O0)
+        pb = clouds["b"]
+        pab = np.concatenate([pa[:, :3] @ Ta[:3, :3].T + Ta[:3, 3], pb[:, :3] @ Tb[:3, :3].T + Tb[:3, 3]])
+        out.append(dict(pa=pa, pb=pb, Ta=Ta, Tb=Tb, pab=pab, kind=kf["kind"], instruction=kf["instruction"],
+                        env_id=base.spec.id, episode_id=ep.episode_id, keyframe=i))
+    return out
+
+
+def convert(traj_paths: list[str], output: str, voxel_size=0.004, num_points=2048, cameras=None, camera_size=128,
+            count=None, quiet=False) -> dict:
+    from tqdm import tqdm
+
+    import ms_imagine  # noqa: F401
+    from ms_imagine.dataset import write_training_set
+    from ms_imagine.list_tasks import registered_env_ids
+
+    known = registered_env_ids()
+    samples, sources = [], []
+    t0 = time.time()
+    n_episodes = 0
+    for p in traj_paths:
+        path = Path(p)
+        h5, meta, episodes = _load_trajectory(path)
+        with h5:
+            env_id = (meta.get("env_info") or {}).get("env_id")
+            if env_id not in known:
+                raise DemoError(f"{path}: unknown env id {env_id!r}; ms-imagine tasks: {', '.join(known)}")
+            env = _make_env(env_id, meta, camera_size)
+            try:
+                for ep in tqdm(episodes[:count], desc=f"convert {env_id}", dynamic_ncols=True, disable=quiet):
+                    samples += episode_samples(env, h5[f"traj_{ep.episode_id}"], ep,
+                                               f"{path} episode {ep.episode_id}", cameras)
+                    n_episodes += 1
+            finally:
+                env.close()
+        sources.append(dict(path=str(path), env_id=env_id, episodes=len(episodes[:count])))
+    attrs = dict(source_trajectories=sources, voxel_size=float(voxel_size), num_points=int(num_points),
+                 cameras=cameras or "all", camera_size=int(camera_size), format="ms-imagine training set v1")
+    write_training_set(output, samples, attrs)
+    return dict(samples=len(samples), episodes=n_episodes, seconds=time.time() - t0)
+
+
+def main(args: Args) -> int:
+    try:
+        stats = convert(args.traj_path, args.output, args.voxel_size, args.num_points, args.cameras,
+                        args.camera_size, args.count, args.quiet)
+    except DemoError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rate = 60 * stats["samples"] / max(stats["seconds"], 1e-9)
+    print(f"wrote {args.output}: {stats['samples']} samples from {stats['episodes']} episodes "
+          f"in {stats['seconds']:.1f} s ({rate:.0f} samples/min)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Args)))

@@ -1,0 +1,45 @@
+"""`ms-imagine quickstart` (what `make quickstart` runs): the shipped Imagination Policy on held-out StackWine-v1
+episodes, with a video and an imagination picture.
+
+It calls `ms-imagine eval` with the shipped checkpoint (ms_imagine/checkpoints), prints success_once, and says
+where the video, the imagination PNGs and the JSON are.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from ms_imagine.eval import run
+
+
+@dataclass
+class Args:
+    env_id: Annotated[str, tyro.conf.arg(aliases=["-e"])] = "StackWine-v1"
+    """the task (the embedded default: StackWine-v1)"""
+    num_episodes: Annotated[int, tyro.conf.arg(aliases=["-n"])] = 3
+    """held-out episodes (seeds from 10000, disjoint from the demos the checkpoint was trained on)"""
+    out: str = "runs/quickstart"
+    """folder for results.json, videos/ and images/"""
+
+
+def main(args: Args) -> int:
+    out = Path(args.out)
+    eval_args = run.Args(env_id=args.env_id, policy="imagine", num_episodes=args.num_episodes,
+                         json=str(out / "results.json"), video_dir=str(out / "videos"),
+                         image_dir=str(out / "images"))
+    rc = run.main(eval_args)
+    videos = sorted((out / "videos" / args.env_id).glob("*.mp4"))
+    images = sorted((out / "images" / args.env_id).glob("*.png"))
+    print(f"\nvideos: {out / 'videos' / args.env_id}/ ({len(videos)} mp4)")
+    print(f"imagination pictures: {out / 'images' / args.env_id}/ ({len(images)} png)")
+    print(f"results: {out / 'results.json'}")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Args)))

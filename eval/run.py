@@ -1,0 +1,297 @@
+"""`ms-imagine eval`: ManiSkill-style evaluation of the Imagination Policy or the key-frame expert.
+
+    ms-imagine eval -e StackWine-v1 --policy imagine [--checkpoint DIR] -n 25 [--seed 10000] [--runs 3] \
+        [--json out.json] [--video-dir videos/]
+    ms-imagine eval -e all --policy expert -n 25          # a table over the six RLBench tasks, like the paper's
+
+Protocol (ManiSkill's fair evaluation): the env is reconfigured every episode (reconfiguration_freq=1),
+terminations are ignored, and each episode runs the agent's whole key-frame sequence. `success_once` (success at
+any step) is the main metric, with `success_at_end` and `episode_len` beside it. Episode i uses env seed S + i;
+run r uses policy seed `policy_seed + r`. Test seeds start at 10000 by default, disjoint from demo seeds (0 up).
+A planning failure or an exception fails that episode and is counted; Ctrl-C stops and still writes the JSON for
+the episodes done.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+import traceback
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import numpy as np
+import tyro
+
+TEST_SEED = 10_000  # demos are generated from seed 0 upwards; evaluation seeds start here
+SETTLE_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints"
+
+
+@dataclass
+class Args:
+    env_id: Annotated[str, tyro.conf.arg(aliases=["-e"])] = "StackWine-v1"
+    """env id, or "all" for the six RLBench tasks"""
+    policy: Literal["imagine", "expert"] = "imagine"
+    """imagine: the Imagination Policy; expert: the ground-truth key-frame poses (the paper's upper bound)"""
+    checkpoint: Optional[str] = None
+    """folder holding the pick and place checkpoints (pick.pt / place.pt, or training folders pick/ and place/);
+    default: the shipped ms_imagine/checkpoints"""
+    num_episodes: Annotated[int, tyro.conf.arg(aliases=["-n"])] = 10
+    """episodes per run"""
+    seed: int = TEST_SEED
+    """episode i uses env seed seed + i"""
+    runs: int = 1
+    """evaluation runs, each with its own policy seed"""
+    policy_seed: int = 0
+    """run r samples the flow with seed policy_seed + r"""
+    steps: Optional[int] = None
+    """Euler steps per generation (default: the checkpoint's config)"""
+    reobserve: bool = False
+    """render again after the grasp and plan the place from the object as held"""
+    camera_size: int = 128
+    """camera resolution"""
+    json: Optional[str] = None
+    """write the results here (atomically)"""
+    video_dir: Optional[str] = None
+    """write one mp4 per episode here"""
+    image_dir: Optional[str] = None
+    """write per-episode imagination PNGs here (default: next to the videos or the JSON)"""
+    quiet: bool = False
+    """no progress bar"""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def checkpoint_paths(checkpoint: Optional[str]) -> tuple[Path, Path]:
+    root = Path(checkpoint) if checkpoint else CHECKPOINT_DIR
+    found = []
+    for kind in ("pick", "place"):
+        for cand in (root / f"{kind}.pt", root / kind):
+            if cand.exists():
+                found.append(cand)
+                break
+        else:
+            raise FileNotFoundError(f"no {kind} checkpoint in {root} (expected {kind}.pt or a {kind}/ training folder)")
+    return found[0], found[1]
+
+
+def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int]):
+    from ms_imagine.policy.policy import Policy
+
+    pick, place = checkpoint_paths(checkpoint)
+    return Policy.from_checkpoints(pick=pick, place=place, seed=seed, steps=steps)
+
+
+def check_policy_covers(policy, env) -> list[str]:
+    """Warnings for key-frame texts of this task that the checkpoint was not trained on."""
+    from ms_imagine.dataset import conditioning_text
+
+    out = []
+    base = env.unwrapped
+    for kf in base.keyframes(0):
+        kind = "pick" if kf.kind == "pick" else "place"
+        known = policy.instructions(kind)
+        text = conditioning_text(kf.kind, kf.instruction)
+        if known and text not in known:
+            out.append(f"{base.spec.id}: the {kind} checkpoint was not trained on {text!r}")
+    envs = {k for kind in ("pick", "place") for k in ((policy.info.get(kind) or {}).get("data_summary") or {}).get("env_ids", {})}
+    if envs and base.spec.id not in envs:
+        out.append(f"{base.spec.id}: the checkpoint was trained on {sorted(envs)} only")
+    return out
+
+
+def make_env(env_id: str, camera_size: int, video: bool):
+    import gymnasium as gym
+
+    import ms_imagine  # noqa: F401
+
+    return gym.make(env_id, obs_mode="none", control_mode="pd_joint_pos", reconfiguration_freq=1,
+                    camera_size=camera_size, render_mode="rgb_array" if video else None)
+
+
+def std_err(values: list[float]) -> float:
+    if len(values) < 2:
+        return 0.0
+    return float(np.std(values, ddof=1) / math.sqrt(len(values)))
+
+
+def _stage_metrics(info: dict) -> dict:
+    """Per-stage success flags a multi-stage task reports (keys ending in _success, besides success)."""
+    return {k: bool(np.asarray(v).reshape(-1)[0]) for k, v in info.items() if k.endswith("_success")}
+
+
+def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional[Path]) -> dict:
+    t0 = time.time()
+    log.reset(seed=seed)
+    error, failed_stage, result = None, None, None
+    try:
+        result = agent.run_episode(log)
+        failed_stage = result.exec.failed_stage
+        error = result.error
+        for _ in range(SETTLE_STEPS):
+            log.step(_hold_action(env))
+    except Exception as e:  # noqa: BLE001 - one broken episode must not end the evaluation
+        error = f"{type(e).__name__}: {e}"
+        traceback.print_exc(limit=2, file=sys.stderr)
+    succ = log.successes[: max_steps + 1]
+    info = env.unwrapped.evaluate()
+    ep = dict(seed=seed, success_once=bool(any(succ)), success_at_end=bool(succ[-1]) if succ else False,
+              episode_len=min(log.steps, max_steps), wall_s=round(time.time() - t0, 3),
+              failed_stage=failed_stage, error=error, instruction=env.unwrapped.instruction[0],
+              **_stage_metrics({k: v for k, v in info.items()}))
+    if image_path is not None and result is not None and result.imaginations:
+        from ms_imagine.eval.plots import imagination_png
+
+        ep["image"] = str(imagination_png(result.imaginations, image_path, title=f"{env.unwrapped.spec.id} seed {seed}"))
+    return ep
+
+
+def _hold_action(env):
+    """pd_joint_pos action that holds the arm where it is and keeps the gripper as it is."""
+    base = env.unwrapped
+    qpos = base.agent.robot.get_qpos()[0].cpu().numpy()
+    gripper = 1.0 if qpos[-1] > 0.02 else -1.0
+    return np.concatenate([qpos[:7], [gripper]]).astype(np.float32)
+
+
+def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
+    """All runs of one task -> the result dict (JSON layout)."""
+    from tqdm import tqdm
+
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    from ms_imagine.eval.agents import ExpertAgent, ImagineAgent
+    from ms_imagine.wrappers import StepLog
+
+    video = args.video_dir is not None
+    env = make_env(env_id, args.camera_size, video)
+    max_steps = env.unwrapped.spec.max_episode_steps or 10**9
+    wrapped = env
+    if video:
+        wrapped = RecordEpisode(env, str(Path(args.video_dir) / env_id), save_trajectory=False, save_video=True,
+                                info_on_video=False, video_fps=30, save_on_reset=True)
+    log = StepLog(wrapped)
+    image_root = args.image_dir or args.video_dir or (str(Path(args.json).parent) if args.json else None)
+    out = dict(env_id=env_id, policy=args.policy, checkpoint=None, num_episodes=args.num_episodes,
+               runs=args.runs, seed=args.seed, episodes=[], warnings=[])
+    interrupted = False
+    try:
+        for r in range(args.runs):
+            if args.policy == "expert":
+                agent = ExpertAgent()
+            else:
+                policy = policies[r]
+                out["checkpoint"] = {k: v["path"] for k, v in policy.info.items()}
+                agent = ImagineAgent(policy, steps=args.steps, reobserve=args.reobserve)
+            episodes = []
+            bar = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True, disable=args.quiet)
+            for i in bar:
+                if r == 0 and i == 0 and args.policy == "imagine":
+                    log.reset(seed=args.seed)
+                    for w in check_policy_covers(policy, env):
+                        warnings.warn(w)
+                        out["warnings"].append(w)
+                img = (Path(image_root) / env_id / f"run{r}_seed{args.seed + i}.png") if image_root and args.policy == "imagine" else None
+                ep = run_episode(env, log, agent, args.seed + i, max_steps, img)
+                ep.update(run=r, episode=i)
+                episodes.append(ep)
+                out["episodes"].append(ep)
+                bar.set_postfix(success_once=np.mean([e["success_once"] for e in episodes]))
+            bar.close()
+            tqdm.write(f"{env_id} run {r}: " + "  ".join(f"{k}: {v:.4f}" for k, v in _summarise(episodes).items()))
+    except KeyboardInterrupt:
+        interrupted = True
+        print(f"\ninterrupted: writing the {len(out['episodes'])} episodes done", file=sys.stderr)
+    finally:
+        if video:
+            wrapped.close()
+        else:
+            env.close()
+    eps = out["episodes"]
+    out.update(_summarise(eps) if eps else dict(success_once=0.0, success_at_end=0.0, episode_len=0.0))
+    # runs are the unit of the standard error (a run cut short by Ctrl-C counts with the episodes it has)
+    per_run = [_summarise([e for e in eps if e["run"] == r])["success_once"] for r in sorted({e["run"] for e in eps})]
+    out["success_once_per_run"] = per_run
+    out["success_once"] = float(np.mean(per_run)) if per_run else 0.0
+    out["std_err"] = std_err(per_run) if len(per_run) > 1 else _binomial_se(out["success_once"], len(eps))
+    out["interrupted"] = interrupted
+    stages = sorted({k for e in out["episodes"] for k in e if k.endswith("_success")})
+    if stages:
+        out["stages"] = {k: float(np.mean([e.get(k, False) for e in out["episodes"]])) for k in stages}
+    return out
+
+
+def _binomial_se(p: float, n: int) -> float:
+    return float(math.sqrt(p * (1 - p) / n)) if n else 0.0
+
+
+def _summarise(episodes: list[dict]) -> dict:
+    return dict(success_once=float(np.mean([e["success_once"] for e in episodes])),
+                success_at_end=float(np.mean([e["success_at_end"] for e in episodes])),
+                episode_len=float(np.mean([e["episode_len"] for e in episodes])))
+
+
+def write_json(path: str, data) -> None:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, p)
+
+
+def print_table(results: list[dict], policy: str) -> None:
+    from ms_imagine.eval.paper import SHORT_NAMES, paper_success
+
+    print(f"\n{'task':<16} {'success_once':>14} {'at_end':>8} {'len':>6}   paper (10 demos / expert)")
+    for r in results:
+        name = SHORT_NAMES.get(r["env_id"], r["env_id"])
+        paper = paper_success(r["env_id"], policy)
+        ps = f"{paper:.2f}" if paper is not None else "-"
+        print(f"{name:<16} {100 * r['success_once']:>7.2f} +- {100 * r['std_err']:<5.2f}"
+              f"{100 * r['success_at_end']:>7.1f} {r['episode_len']:>6.0f}   {ps}")
+
+
+def main(args: Args) -> int:
+    from ms_imagine.eval.paper import RLBENCH_ORDER
+    from ms_imagine.list_tasks import registered_env_ids
+
+    env_ids = RLBENCH_ORDER if args.env_id == "all" else [args.env_id]
+    known = registered_env_ids()
+    missing = [e for e in env_ids if e not in known]
+    if missing:
+        raise SystemExit(f"unknown env id {', '.join(map(repr, missing))}; ms-imagine tasks: {', '.join(known)}")
+    if args.num_episodes < 1 or args.runs < 1:
+        raise SystemExit("--num-episodes and --runs must be >= 1")
+    policies = []
+    if args.policy == "imagine":
+        policies = [load_policy(args.checkpoint, args.policy_seed + r, args.steps) for r in range(args.runs)]
+    results = []
+    for env_id in env_ids:
+        res = evaluate_task(args, env_id, policies)
+        results.append(res)
+        print(f"{env_id}: success_once: {res['success_once']:.4f} +- {res['std_err']:.4f}  "
+              f"success_at_end: {res['success_at_end']:.4f}  episode_len: {res['episode_len']:.1f}")
+        if res["interrupted"]:
+            break
+    if len(results) > 1:
+        print_table(results, args.policy)
+    if args.json:
+        write_json(args.json, results[0] if len(results) == 1 else dict(policy=args.policy, tasks=results))
+        print(f"wrote {args.json}")
+        if len(results) > 1:
+            from ms_imagine.eval.plots import success_bar_chart
+
+            png = success_bar_chart(results, args.policy, Path(args.json).with_suffix(".png"))
+            print(f"wrote {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Args)))

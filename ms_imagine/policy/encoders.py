@@ -1,0 +1,79 @@
+"""Point encoders phi_a, phi_b: XYZ + RGB in, a 64-d feature per point out.
+
+`PointEncoder` wraps a backbone (PVCNN or PointNet) with the input frame: "none" feeds the centred xyz (the paper:
+rotation invariance is learned from SO(3) augmentation) and "pca" feeds xyz in the cloud's canonical PCA frame
+(`frames.pca_frame`), so the features are invariant to rotating and translating the input by construction.
+Both are permutation-equivariant: permuting the input points permutes the output features the same way.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import ImagineConfig
+from .frames import to_canonical
+from .pvcnn import PVCNNEncoder
+
+__all__ = ["PointNetEncoder", "PointEncoder", "COORD_SCALE"]
+
+COORD_SCALE = 10.0  # network inputs are xyz / 0.1 m, so a tabletop object's coordinates are O(1)
+
+
+class PointNetEncoder(nn.Module):
+    """PointNet per-point encoder: shared MLP, max-pooled global feature concatenated back, shared MLP head.
+
+    (points (B, N, C_in)) -> (B, N, out_dim).
+    """
+
+    def __init__(self, in_channels: int, channels: tuple[int, ...], global_dim: int, out_dim: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        prev = in_channels
+        for c in channels:
+            layers += [nn.Linear(prev, c), nn.SiLU()]
+            prev = c
+        self.local = nn.Sequential(*layers)
+        self.global_mlp = nn.Sequential(nn.Linear(prev, global_dim), nn.SiLU())
+        head = max(out_dim * 2, 128)
+        self.head = nn.Sequential(nn.Linear(prev + global_dim, head), nn.SiLU(), nn.Linear(head, out_dim))
+
+    def forward(self, points: torch.Tensor, coords: torch.Tensor | None = None) -> torch.Tensor:
+        h = self.local(points)
+        g = self.global_mlp(h).amax(dim=1, keepdim=True)
+        return self.head(torch.cat([h, g.expand(-1, h.shape[1], -1)], dim=-1))
+
+
+class PointEncoder(nn.Module):
+    """phi: (B, N, 6) xyz + rgb (rgb in [0, 1]) -> (B, N, feat_dim)."""
+
+    def __init__(self, cfg: ImagineConfig, frame: str | None = None) -> None:
+        super().__init__()
+        self.frame = cfg.encoder_frame if frame is None else frame
+        self.use_color = cfg.use_color
+        in_ch = 6 if cfg.use_color else 3
+        if cfg.encoder == "pvcnn":
+            self.backbone: nn.Module = PVCNNEncoder(in_ch, cfg.encoder_channels, cfg.encoder_resolutions,
+                                                    cfg.encoder_global, cfg.feat_dim, dropout=cfg.dropout)
+        else:
+            self.backbone = PointNetEncoder(in_ch, cfg.encoder_channels, cfg.encoder_global, cfg.feat_dim)
+        # a linear path from the (canonical) input to the features: the target of a sample is a rigid, i.e. linear,
+        # function of its canonical coordinates, which this makes easy to express precisely
+        self.skip = nn.Linear(in_ch, cfg.feat_dim)
+
+    def canonical_xyz(self, xyz: torch.Tensor) -> torch.Tensor:
+        if self.frame == "pca":
+            return to_canonical(xyz)
+        return xyz - xyz.mean(dim=1, keepdim=True)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        if points.ndim != 3 or points.shape[-1] < 3:
+            raise ValueError(f"encoder input must be (B, N, 3 or 6); got {tuple(points.shape)}")
+        xyz = self.canonical_xyz(points[..., :3])
+        if self.use_color:
+            if points.shape[-1] < 6:
+                raise ValueError(f"this encoder uses colour: input must be (B, N, 6); got {tuple(points.shape)}")
+            feats = torch.cat([xyz * COORD_SCALE, points[..., 3:6]], dim=-1)
+        else:
+            feats = xyz * COORD_SCALE
+        return self.backbone(feats, xyz) + self.skip(feats)

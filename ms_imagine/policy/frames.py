@@ -1,0 +1,48 @@
+"""Canonical PCA frames: the rotation-invariant input of the cpu config's encoders.
+
+For a cloud X (N, 3) with centroid c and covariance eigenvectors e1, e2, e3 (eigenvalues descending), the frame
+E = [s1 e1, s2 e2, (s1 e1) x (s2 e2)] with s_i = sign(sum_k ((x_k - c) . e_i)^3) (the third moment along the axis)
+is a proper rotation (det +1) that turns with the cloud: E(g X) = g E(X) for every rotation g, so the canonical
+coordinates (X - c) E are unchanged by rotating and translating the input.  It is well defined while the three
+eigenvalues are distinct and the first two third moments are not ~0; near such degeneracies (bodies of revolution,
+point-symmetric shapes, very partial views) the frame can flip between samples, which is why this is an option,
+not the paper's recipe.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["pca_frame", "to_canonical"]
+
+
+def pca_frame(xyz: torch.Tensor, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N, 3) points (optionally (B, N) weights >= 0) -> (centroid (B, 3), frame (B, 3, 3) with columns e1 e2 e3).
+
+    Computed in float64; the frame is a proper rotation.
+    """
+    x = xyz.double()
+    if weights is None:
+        w = torch.ones(x.shape[:-1], dtype=x.dtype, device=x.device)
+    else:
+        w = weights.double()
+    w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+    c = (w.unsqueeze(-1) * x).sum(-2)
+    d = x - c.unsqueeze(-2)
+    cov = (d * w.unsqueeze(-1)).transpose(-1, -2) @ d
+    _, vecs = torch.linalg.eigh(cov)  # ascending eigenvalues
+    vecs = vecs.flip(-1)  # descending: e1 has the largest variance
+    proj = d @ vecs  # (B, N, 3)
+    third = (w.unsqueeze(-1) * proj**3).sum(-2)  # (B, 3)
+    sign = torch.where(third >= 0, 1.0, -1.0).to(x.dtype)
+    e1 = vecs[..., 0] * sign[..., 0:1]
+    e2 = vecs[..., 1] * sign[..., 1:2]
+    e3 = torch.linalg.cross(e1, e2)
+    frame = torch.stack([e1, e2, e3], dim=-1)
+    return c.to(xyz.dtype), frame.to(xyz.dtype)
+
+
+def to_canonical(xyz: torch.Tensor) -> torch.Tensor:
+    """(B, N, 3) -> (B, N, 3) coordinates in the cloud's own PCA frame (invariant to rotating / translating xyz)."""
+    c, frame = pca_frame(xyz)
+    return (xyz - c.unsqueeze(-2)) @ frame

@@ -1,0 +1,111 @@
+"""f_gen: encoders + language + velocity network, the rectified-flow loss and the batched Euler sampler.
+
+Layout of every joint cloud: [P_a points (n_a) | P_b points (n_b)].
+
+- Training (`forward` returns the loss): X_0 ~ N(0, noise_std^2), t ~ U(0, 1) (stratified over the batch),
+  X_t = t P_ab + (1 - t) X_0, target velocity P_ab - X_0; the squared error is summed over points and xyz and
+  averaged over the batch.
+  Pick mode: the gripper part of X_t is held at its canonical position P_ab[:n_a] for every t and only P_b's points
+  are in the loss.  Place mode: every point is generated and in the loss.
+- Sampling (`sample`): the encoders and the language run once; then N Euler steps
+  X_{t + 1/N} = X_t + v(X_t, t) / N from X_0 (pick: the gripper part stays at `a_hold`).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from .config import ImagineConfig
+from .encoders import PointEncoder
+from .generator import make_generator
+from .language import LanguageEncoder
+
+__all__ = ["ImaginationModel", "KINDS"]
+
+KINDS = ("pick", "place")
+
+
+class ImaginationModel(nn.Module):
+    """One generative model f_gen (a picker or a placer)."""
+
+    def __init__(self, cfg: ImagineConfig, kind: str) -> None:
+        super().__init__()
+        if kind not in KINDS:
+            raise ValueError(f"kind={kind!r}: must be one of {KINDS}")
+        self.cfg = cfg
+        self.kind = kind
+        self.phi_a = PointEncoder(cfg, frame="none" if kind == "pick" and cfg.pick_gripper_canonical else None)
+        self.phi_b = PointEncoder(cfg)
+        self.language = LanguageEncoder(cfg)
+        self.generator = make_generator(cfg)
+
+    # --- conditioning (once per generation) ------------------------------------------------------------------
+    def condition(self, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str]) -> dict:
+        """pa (B, n_a, 6), pb (B, n_b, 6) centred clouds, texts (B,) -> the generator's per-generation context."""
+        if pa.shape[0] != pb.shape[0] or len(texts) != pa.shape[0]:
+            raise ValueError(f"batch sizes differ: pa {pa.shape[0]}, pb {pb.shape[0]}, texts {len(texts)}")
+        feats = torch.cat([self.phi_a(pa), self.phi_b(pb)], dim=1)
+        lang = self.language(list(texts))
+        return self.generator.prepare(feats, lang, pa.shape[1])
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: dict) -> torch.Tensor:
+        return self.generator(x_t, t, ctx)
+
+    # --- training --------------------------------------------------------------------------------------------
+    def forward(self, pa: torch.Tensor, pb: torch.Tensor, target: torch.Tensor, texts: Sequence[str],
+                x0: torch.Tensor | None = None, t: torch.Tensor | None = None) -> torch.Tensor:
+        """The rectified-flow loss (a scalar).  target (B, n_a + n_b, 3) = P_ab, unrotated."""
+        B, n_a = pa.shape[0], pa.shape[1]
+        if target.shape != (B, n_a + pb.shape[1], 3):
+            raise ValueError(f"target must be (B, n_a + n_b, 3) = {(B, n_a + pb.shape[1], 3)}; got {tuple(target.shape)}")
+        ctx = self.condition(pa, pb, texts)
+        if x0 is None:
+            x0 = torch.randn_like(target) * self.cfg.noise_std
+        if self.kind == "pick":
+            x0 = torch.cat([target[:, :n_a], x0[:, n_a:]], dim=1)
+        if t is None:  # t ~ U(0, 1), stratified over the batch (same marginal, lower-variance gradient)
+            u = (torch.arange(B, device=target.device) + torch.rand(B, device=target.device)) / B
+            t = u[torch.randperm(B, device=target.device)].to(target.dtype)
+        x_t = t[:, None, None] * target + (1 - t[:, None, None]) * x0
+        err = (self.velocity(x_t, t, ctx) - (target - x0)) ** 2
+        if self.kind == "pick":
+            err = err[:, n_a:]
+        return err.sum(dim=(1, 2)).mean()
+
+    # --- sampling --------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(self, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str], steps: int | None = None,
+               a_hold: torch.Tensor | None = None, generator: torch.Generator | None = None,
+               x0: torch.Tensor | None = None, return_trajectory: bool = False):
+        """Generate P_ab_hat (B, n_a + n_b, 3) with `steps` Euler steps (default cfg.sample_steps).
+
+        Pick mode needs a_hold (B, n_a, 3): the gripper's canonical positions, held fixed.  With return_trajectory
+        the states X_0 .. X_1 come back too, as a list of (B, n_a + n_b, 3).  x0 (B, n_a + n_b, 3) replaces the
+        random start N(0, noise_std^2) (drawn on the CPU from `generator`, so it is reproducible on any device).
+        """
+        steps = self.cfg.sample_steps if steps is None else int(steps)
+        if steps < 1:
+            raise ValueError(f"steps={steps}: must be >= 1")
+        B, n_a, n_b = pa.shape[0], pa.shape[1], pb.shape[1]
+        ctx = self.condition(pa, pb, texts)
+        if x0 is None:
+            x0 = torch.randn(B, n_a + n_b, 3, generator=generator, device="cpu") * self.cfg.noise_std
+        x = x0.to(pa.device, pa.dtype)
+        if self.kind == "pick":
+            if a_hold is None or a_hold.shape != (B, n_a, 3):
+                raise ValueError(f"pick sampling needs a_hold of shape {(B, n_a, 3)} (the canonical gripper points)")
+            x = torch.cat([a_hold.to(x), x[:, n_a:]], dim=1)
+        traj = [x.clone()] if return_trajectory else None
+        dt = 1.0 / steps
+        for i in range(steps):
+            t = torch.full((B,), i * dt, device=x.device, dtype=x.dtype)
+            v = self.velocity(x, t, ctx)
+            if self.kind == "pick":
+                v[:, :n_a] = 0
+            x = x + v * dt
+            if traj is not None:
+                traj.append(x.clone())
+        return (x, traj) if return_trajectory else x

@@ -1,0 +1,199 @@
+"""The object the evaluation loop calls: world-frame clouds and an instruction in, a world TCP pose out.
+
+    policy = Policy.from_checkpoints(pick="runs/pick", place="runs/place")
+    grasp = policy.predict_pick(P_b, "put the phone on the base")            # grasp.pose: (4, 4) world TCP
+    pre = policy.predict_place(P_a, P_b, "put the phone on the base", tcp, stage="preplace")
+    place = policy.predict_place(P_a, P_b, "put the phone on the base", tcp, stage="place")
+
+Clouds are (n, 6) world xyz + rgb in [0, 1] (numpy or torch), segmented as in training.  Each call preprocesses
+like training (centre, voxel-downsample, resample to the config's num_points), generates the imagined cloud
+(Euler steps: `steps`, default the config's sample_steps), fits T_a / T_b and applies the action formulas of
+`ms_imagine.policy.actions`.  The model is conditioned on `conditioning_text(stage, instruction)`, as in training.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ms_imagine.dataset import conditioning_text, preprocess_cloud
+from ms_imagine.geometry import invert_transform, rigid_fit, transform_points
+
+from .actions import pick_pose_world, place_motion_world, place_tcp_world, translation
+from .checkpoint import load_checkpoint, model_from_checkpoint
+from .model import ImaginationModel
+
+__all__ = ["Imagination", "Policy", "auto_device"]
+
+
+def auto_device(device: str | torch.device = "auto") -> torch.device:
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+@dataclass
+class Imagination:
+    """One prediction.  Arrays are float64 numpy.
+
+    pose: (4, 4) world TCP pose to go to (pick: the grasp; place / preplace: the TCP pose that puts the object there).
+    motion: (4, 4) world rigid motion of object b (place / preplace; identity for pick).
+    generated: (n_a + n_b, 3) the imagined cloud in the model's target frame; generated_world: the same mapped into
+    the world (pick: the gripper drawn at the grasp; place: the object drawn at its goal beside the placement).
+    pa, pb: (N, 6) the world-frame points the model saw (after downsampling / resampling), in `generated`'s order.
+    T_a, T_b: (4, 4) the Kabsch fits from the centred inputs; fit_rmse_a / fit_rmse_b (m): how rigid the imagined
+    parts are (a confidence signal).  seconds: wall time of the call.
+    """
+
+    kind: str
+    pose: np.ndarray
+    motion: np.ndarray
+    generated: np.ndarray
+    generated_world: np.ndarray
+    pa: np.ndarray
+    pb: np.ndarray
+    T_a: np.ndarray
+    T_b: np.ndarray
+    fit_rmse_a: float
+    fit_rmse_b: float
+    steps: int
+    text: str
+    seconds: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def _cloud(x, name: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).detach().cpu().double()
+    if t.ndim != 2 or t.shape[1] not in (3, 6) or t.shape[0] < 3:
+        raise ValueError(f"{name} must be an (n >= 3, 6) xyz + rgb cloud; got {tuple(t.shape)}")
+    if t.shape[1] == 3:
+        raise ValueError(f"{name} has no colours ((n, 3)); the model takes (n, 6) xyz + rgb in [0, 1]")
+    return t
+
+
+class Policy:
+    """Imagination Policy: a picker and / or a placer (each an ImaginationModel) behind world-frame methods."""
+
+    def __init__(self, pick: ImaginationModel | None = None, place: ImaginationModel | None = None, *,
+                 gripper: dict | None = None, tcp_in_gripper: torch.Tensor | np.ndarray | None = None,
+                 steps: int | None = None, voxel_size: float | None = None, seed: int = 0,
+                 device: str | torch.device = "auto", info: dict | None = None) -> None:
+        if pick is None and place is None:
+            raise ValueError("Policy needs a pick model, a place model, or both")
+        if pick is not None and pick.kind != "pick":
+            raise ValueError(f"the pick model is a {pick.kind!r} model")
+        if place is not None and place.kind != "place":
+            raise ValueError(f"the place model is a {place.kind!r} model")
+        if pick is not None and gripper is None:
+            raise ValueError("a pick model needs the canonical gripper cloud (gripper={'points', 'hold'})")
+        self.device = auto_device(device)
+        self.pick_model = pick.to(self.device).eval() if pick is not None else None
+        self.place_model = place.to(self.device).eval() if place is not None else None
+        self.gripper = gripper
+        self.tcp_in_gripper = (torch.eye(4, dtype=torch.float64) if tcp_in_gripper is None
+                               else torch.as_tensor(tcp_in_gripper, dtype=torch.float64))
+        self.steps = steps
+        self.voxel_size = voxel_size  # None: each model's config
+        self.info = info or {}
+        self.generator = torch.Generator().manual_seed(seed)
+
+    # --- construction --------------------------------------------------------------------------------------------
+    @classmethod
+    def from_checkpoints(cls, pick: str | os.PathLike | None = None, place: str | os.PathLike | None = None, *,
+                         steps: int | None = None, seed: int = 0, device: str | torch.device = "auto",
+                         config_overrides: dict | None = None) -> "Policy":
+        """Load a picker and / or a placer (files or training output folders)."""
+        models, info, gripper, tcp = {}, {}, None, None
+        for kind, path in (("pick", pick), ("place", place)):
+            if path is None:
+                continue
+            ckpt = load_checkpoint(path)
+            models[kind] = model_from_checkpoint(ckpt, kind=kind, config_overrides=config_overrides)
+            info[kind] = {"path": ckpt["path"], "step": ckpt.get("step"), "data_summary": ckpt.get("data_summary"),
+                          "config": ckpt["config"]}
+            if kind == "pick":
+                gripper, tcp = ckpt.get("gripper"), ckpt.get("tcp_in_gripper")
+                if gripper is None:
+                    raise ValueError(f"{ckpt['path']}: pick checkpoint without the canonical gripper cloud")
+        return cls(models.get("pick"), models.get("place"), gripper=gripper, tcp_in_gripper=tcp, steps=steps,
+                   seed=seed, device=device, info=info)
+
+    def instructions(self, kind: str) -> list[str]:
+        """The conditioning texts the model of `kind` was trained on (from its checkpoint's data summary)."""
+        return list(((self.info.get(kind) or {}).get("data_summary") or {}).get("texts", []))
+
+    # --- helpers -------------------------------------------------------------------------------------------------
+    def _prep(self, model: ImaginationModel, cloud: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        vs = model.cfg.voxel_size if self.voxel_size is None else self.voxel_size
+        return preprocess_cloud(cloud, model.cfg.num_points, vs, generator=self.generator)
+
+    def _sample(self, model, pa_c, pb_c, text, steps, a_hold=None):
+        steps = steps or self.steps or model.cfg.sample_steps
+        dev = self.device
+        gen = model.sample(pa_c[None].to(dev), pb_c[None].to(dev), [text], steps=steps,
+                           a_hold=None if a_hold is None else a_hold[None].to(dev, torch.float32),
+                           generator=self.generator)
+        return gen[0].double().cpu(), steps
+
+    # --- the two calls -------------------------------------------------------------------------------------------
+    def predict_pick(self, P_b, instruction: str, *, steps: int | None = None, stage: str = "pick") -> Imagination:
+        """Grasp pose (world TCP, (4, 4)) for object cloud P_b (n, 6), and the imagined cloud."""
+        if self.pick_model is None:
+            raise RuntimeError("this Policy has no pick model")
+        t0 = time.perf_counter()
+        m = self.pick_model
+        pb = _cloud(P_b, "P_b")
+        g_points = torch.as_tensor(self.gripper["points"]).double()
+        g_hold = torch.as_tensor(self.gripper["hold"]).double()
+        pa_c, ia, _ = self._prep(m, g_points)
+        pb_c, _, c_b = self._prep(m, pb)
+        text = conditioning_text(stage, instruction)
+        gen, steps = self._sample(m, pa_c, pb_c, text, steps, a_hold=g_hold[ia])
+        n_a = pa_c.shape[0]
+        fa = rigid_fit(pa_c[:, :3].double(), gen[:n_a])  # the held gripper: only for the record
+        fb = rigid_fit(pb_c[:, :3].double(), gen[n_a:])
+        grasp_frame = pick_pose_world(fb.T, c_b)  # canonical gripper frame in the world
+        pose = grasp_frame @ self.tcp_in_gripper
+        world = transform_points(grasp_frame, gen)
+        pa_w = torch.cat([transform_points(grasp_frame, g_hold[ia]), pa_c[:, 3:].double()], 1)
+        pb_w = torch.cat([pb_c[:, :3].double() + c_b, pb_c[:, 3:].double()], 1)
+        return Imagination("pick", pose.numpy(), np.eye(4), gen.numpy(), world.numpy(), pa_w.numpy(), pb_w.numpy(),
+                           fa.T.numpy(), fb.T.numpy(), float(fa.rmse), float(fb.rmse), steps, text,
+                           time.perf_counter() - t0)
+
+    def predict_place(self, P_a, P_b, instruction: str, current_tcp_pose, *, stage: str = "place",
+                      steps: int | None = None) -> Imagination:
+        """TCP pose (world, (4, 4)) that moves the held object P_b to its goal relative to the placement P_a
+        (stage "place" or "preplace"), and the imagined cloud.  current_tcp_pose: (4, 4) world TCP pose now, with
+        the object held rigidly."""
+        if self.place_model is None:
+            raise RuntimeError("this Policy has no place model")
+        if stage not in ("place", "preplace"):
+            raise ValueError(f"stage={stage!r}: must be 'place' or 'preplace'")
+        t0 = time.perf_counter()
+        m = self.place_model
+        pa, pb = _cloud(P_a, "P_a"), _cloud(P_b, "P_b")
+        tcp = torch.as_tensor(np.asarray(current_tcp_pose), dtype=torch.float64)
+        if tcp.shape != (4, 4):
+            raise ValueError(f"current_tcp_pose must be (4, 4); got {tuple(tcp.shape)}")
+        pa_c, _, c_a = self._prep(m, pa)
+        pb_c, _, c_b = self._prep(m, pb)
+        text = conditioning_text(stage, instruction)
+        gen, steps = self._sample(m, pa_c, pb_c, text, steps)
+        n_a = pa_c.shape[0]
+        fa = rigid_fit(pa_c[:, :3].double(), gen[:n_a])
+        fb = rigid_fit(pb_c[:, :3].double(), gen[n_a:])
+        T_a, T_b = fa.T, fb.T
+        motion = place_motion_world(T_a, T_b, c_a, c_b)
+        pose = place_tcp_world(motion, tcp)
+        to_world = translation(c_a) @ invert_transform(T_a)  # target frame -> world, through the placement
+        world = transform_points(to_world, gen)
+        pa_w = torch.cat([pa_c[:, :3].double() + c_a, pa_c[:, 3:].double()], 1)
+        pb_w = torch.cat([pb_c[:, :3].double() + c_b, pb_c[:, 3:].double()], 1)
+        return Imagination(stage, pose.numpy(), motion.numpy(), gen.numpy(), world.numpy(), pa_w.numpy(),
+                           pb_w.numpy(), T_a.numpy(), T_b.numpy(), float(fa.rmse), float(fb.rmse), steps, text,
+                           time.perf_counter() - t0)

@@ -1,0 +1,84 @@
+"""The evaluation loop: the key-frame expert on two tasks, the JSON layout, planner failures and exceptions counted
+rather than raised, and the Imagination Policy agent end to end with a tiny checkpoint."""
+
+import json
+
+import pytest
+
+from ms_imagine.eval import run as R
+
+JSON_KEYS = {"env_id", "policy", "checkpoint", "num_episodes", "runs", "success_once", "success_at_end", "std_err",
+             "episodes", "episode_len"}
+
+
+def _args(tmp_path, **kw):
+    base = dict(policy="expert", num_episodes=1, camera_size=48, quiet=True, json=str(tmp_path / "out.json"))
+    base.update(kw)
+    return R.Args(**base)
+
+
+@pytest.mark.parametrize("env_id", ["PhoneOnBase-v1", "StackWine-v1"])
+def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
+    assert R.main(_args(tmp_path, env_id=env_id)) == 0
+    data = json.loads((tmp_path / "out.json").read_text())
+    assert JSON_KEYS <= set(data)
+    assert data["env_id"] == env_id and data["policy"] == "expert" and data["num_episodes"] == 1
+    assert isinstance(data["success_once"], float) and data["success_once"] == 1.0
+    (ep,) = data["episodes"]
+    assert ep["seed"] == R.TEST_SEED and ep["success_once"] and ep["failed_stage"] is None
+    assert 0 < ep["episode_len"] <= 400
+    assert "success_once: 1.0000" in capsys.readouterr().out
+
+
+def test_planner_failure_is_counted_not_raised(tmp_path, monkeypatch):
+    """A key-frame that cannot be planned fails that episode; an exception in the agent fails the next one;
+    the evaluation goes on and writes both."""
+    from ms_imagine.eval import agents
+    from ms_imagine.planning import ExecResult
+
+    calls = {"n": 0}
+
+    def flaky(env, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            return ExecResult(success=False, failed_stage="pick: no IK solution")
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(agents, "execute_keyframes", flaky)
+    assert R.main(_args(tmp_path, env_id="PhoneOnBase-v1", num_episodes=2)) == 0
+    data = json.loads((tmp_path / "out.json").read_text())
+    a, b = data["episodes"]
+    assert a["failed_stage"] == "pick: no IK solution" and not a["success_once"]
+    assert "RuntimeError: boom" in b["error"] and not b["success_once"]
+    assert data["success_once"] == 0.0
+
+
+def test_unknown_env_id_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="unknown env id 'Nope-v1'"):
+        R.main(_args(tmp_path, env_id="Nope-v1"))
+
+
+def test_runs_give_std_err(tmp_path):
+    assert R.std_err([1.0, 0.0]) == pytest.approx(0.5)
+    assert R.std_err([0.5]) == 0.0
+
+
+def test_imagine_policy_end_to_end_with_tiny_checkpoint(phone_training_set, tmp_path):
+    """Train pick and place for a few steps with `ms-imagine train`, then evaluate with `--policy imagine`: the
+    loop runs, writes its JSON and an imagination PNG. (Success is not expected from 10 steps of training.)"""
+    from ms_imagine.policy import train as T
+
+    ckpt = tmp_path / "ckpt"
+    for kind in ("pick", "place"):
+        T.main(T.Args(data=[phone_training_set], kind=kind, config="cpu", steps=10, out=ckpt / kind, quiet=True,
+                      checkpoint_every=10))
+    args = _args(tmp_path, env_id="PhoneOnBase-v1", policy="imagine", checkpoint=str(ckpt), steps=5,
+                 image_dir=str(tmp_path / "img"))
+    assert R.main(args) == 0
+    data = json.loads((tmp_path / "out.json").read_text())
+    assert JSON_KEYS <= set(data) and data["policy"] == "imagine"
+    assert set(data["checkpoint"]) == {"pick", "place"}
+    (ep,) = data["episodes"]
+    assert ep["error"] is None, ep["error"]
+    assert (tmp_path / "img" / "PhoneOnBase-v1").glob("*.png")
+    assert ep.get("image") and (tmp_path / "img" / "PhoneOnBase-v1" / f"run0_seed{R.TEST_SEED}.png").is_file()

@@ -1,0 +1,504 @@
+"""Tests of the Imagination Policy model, its data set and its training entry point (CPU, small, fast).
+
+Tolerances:
+- exact algebra (actions from a perfect generation, equivariance with an invariant-by-design encoder on the same
+  points): 1e-3 deg and 1e-3 mm (float32 networks, float64 fits);
+- overfitting one sample: < 2 mm mean point error (the issue's target);
+- a toy model under the full inference pipeline (voxel downsampling picks other points when the input rotates):
+  see test_trained_toy_model_rotations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+import tyro
+
+from ms_imagine.dataset import (ImagineDataset, TrainingSetError, conditioning_text, make_toy_set,
+                                merge_training_sets, read_training_set, write_training_set)
+from ms_imagine.geometry import invert_transform, random_rotations, rotation_angle_deg, transform_points
+from ms_imagine.policy import (CheckpointError, ClipUnavailableError, ConfigMismatchError, ImaginationModel,
+                               ImagineConfig, Policy, get_config, load_checkpoint, model_from_checkpoint,
+                               save_checkpoint)
+from ms_imagine.policy.actions import fit_parts, pick_pose_world, place_motion_world, translation
+from ms_imagine.policy.encoders import PointEncoder
+from ms_imagine.policy.frames import pca_frame
+from ms_imagine.policy.language import ClipTextEncoder, HashedTextEncoder, LanguageEncoder
+from ms_imagine.policy.pvcnn import devoxelize, voxelize
+from ms_imagine.policy.train import Args, main as train_main
+
+torch.set_num_threads(1)  # the machine's 2 cores are shared; small ops are faster on one thread anyway
+
+TINY_PVCNN = dict(num_points=64, encoder="pvcnn", encoder_channels=(16, 16), encoder_resolutions=(8, 4),
+                  encoder_global=32, generator="pvcnn", gen_channels=(16, 16), gen_resolutions=(8, 4), dropout=0.0)
+TINY_POINTNET = dict(num_points=64, encoder_channels=(32, 32), encoder_global=32, gen_channels=(32, 32))
+
+
+def tiny(name: str = "cpu", **kw) -> ImagineConfig:
+    return get_config(name, **{**(TINY_PVCNN if name == "paper" else TINY_POINTNET), **kw})
+
+
+def random_rigid(gen: torch.Generator) -> torch.Tensor:
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = random_rotations(1, generator=gen, dtype=torch.float64)[0]
+    T[:3, 3] = torch.rand(3, generator=gen, dtype=torch.float64) - 0.5
+    return T
+
+
+def pose_err(A, B) -> tuple[float, float]:
+    A, B = np.asarray(A, np.float64), np.asarray(B, np.float64)
+    return float(rotation_angle_deg(A[:3, :3] @ B[:3, :3].T)), float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+
+
+@pytest.fixture(scope="module")
+def toy_pick(tmp_path_factory) -> Path:
+    return make_toy_set(tmp_path_factory.mktemp("toy") / "pick.h5", samples_per_task=3, objects=["hammer", "wrench"],
+                        num_object_points=400)
+
+
+@pytest.fixture(scope="module")
+def toy_place(tmp_path_factory) -> Path:
+    return make_toy_set(tmp_path_factory.mktemp("toy") / "place.h5", samples_per_task=3,
+                        objects=["hammer", "wrench"], kinds=("preplace", "place"), num_object_points=400)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# config
+
+
+def test_config_presets_and_validation():
+    paper, cpu = get_config("paper"), get_config("cpu")
+    assert paper.num_points == 2048 and paper.encoder == "pvcnn" and paper.sample_steps == 1000
+    assert cpu.encoder_frame == "pca" and cpu.sample_steps <= 50
+    assert paper.feat_dim + paper.lang_dim + paper.time_dim + paper.mask_dim + 3 == 163
+    assert ImagineConfig.from_dict(cpu.to_dict()) == cpu
+    for field, value in [("num_points", 0), ("encoder", "dgcnn"), ("encoder_frame", "vn"), ("noise_std", -1.0),
+                         ("gen_channels", ()), ("time_dim", 31), ("lr_schedule", "step")]:
+        with pytest.raises(ValueError, match=field):
+            cpu.replace(**{field: value})
+    with pytest.raises(ValueError, match="clip_path"):
+        cpu.replace(language="clip")
+    with pytest.raises(ValueError, match="gen_resolutions"):
+        paper.replace(gen_resolutions=(8,))
+    with pytest.raises(ValueError, match="unknown config"):
+        get_config("gpu")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# PVCNN primitives and encoders
+
+
+def test_voxelize_average_and_trilinear_devoxelize():
+    gen = torch.Generator().manual_seed(0)
+    coords = torch.rand(2, 500, 3, generator=gen) - 0.5
+    ones = torch.ones(2, 4, 500)
+    grid, norm = voxelize(ones, coords, 8)
+    occupied = grid[:, 0] > 0
+    assert torch.allclose(grid[:, :, occupied[0]][0], torch.ones(1)) and norm.min() >= 0 and norm.max() <= 7
+    # a grid holding a linear function of the voxel index is read back exactly by trilinear interpolation,
+    # which pins down the (x, y, z) axis order of grid_sample
+    r = 6
+    idx = torch.arange(r, dtype=torch.float32)
+    lin = torch.stack(torch.meshgrid(idx, idx * 2, idx * 3, indexing="ij"))[None]  # channels: x, 2y, 3z
+    pts = torch.rand(1, 100, 3, generator=gen) * (r - 1)
+    out = devoxelize(lin, pts)
+    assert torch.allclose(out[0].T, pts[0] * torch.tensor([1.0, 2.0, 3.0]), atol=1e-4)
+
+
+@pytest.mark.parametrize("preset,frame", [("paper", "none"), ("paper", "pca"), ("cpu", "pca"), ("cpu", "none")])
+def test_encoder_shapes_permutation_and_invariance(preset, frame):
+    cfg = tiny(preset, encoder_frame=frame)
+    torch.manual_seed(0)
+    enc = PointEncoder(cfg).eval()
+    x = make_toy_cloud(2, 64)
+    out = enc(x)
+    assert out.shape == (2, 64, cfg.feat_dim)
+    perm = torch.randperm(64)
+    assert torch.allclose(enc(x[:, perm]), out[:, perm], atol=1e-5)  # permutation-equivariant
+    R = random_rotations(1, generator=torch.Generator().manual_seed(1))[0]
+    xr = x.clone()
+    xr[..., :3] = x[..., :3] @ R.T + 0.3
+    diff = (enc(xr) - out).abs().max()
+    if frame == "pca":
+        assert diff < 1e-4  # rotation/translation invariant by construction
+    else:
+        assert diff > 1e-3  # raw xyz: only augmentation can teach invariance
+
+
+def make_toy_cloud(batch: int, n: int, seed: int = 0) -> torch.Tensor:
+    """Clouds of the toy hammer (asymmetric: a well-defined PCA frame) with colours."""
+    from ms_imagine.dataset import toy_object_cloud
+
+    rng = np.random.default_rng(seed)
+    return torch.from_numpy(np.stack([toy_object_cloud("hammer", n, rng) for _ in range(batch)])).float()
+
+
+def test_pca_frame_turns_with_the_cloud():
+    x = make_toy_cloud(1, 400)[..., :3].double()
+    R = random_rotations(1, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    c, E = pca_frame(x)
+    c2, E2 = pca_frame(x @ R.transpose(-1, -2))
+    assert torch.allclose(E2, R @ E, atol=1e-8) and torch.allclose(torch.linalg.det(E), torch.ones(1, dtype=E.dtype))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# language
+
+
+TASK_INSTRUCTIONS = [
+    "put the phone on the base", "stack the wine bottle", "put the plate in the dish rack",
+    "put the toilet roll on the stand", "plug the charger into the socket", "insert the knife into the block",
+    "grasp the mug by the handle", "grasp the mug by its body", "grasp the banana by the crown",
+    "grasp the banana by the body", "grasp the spoon by the neck", "grasp the spoon by the tail",
+    "grasp the fork by the handle", "grasp the fork by the head", "hang the mug on the tree",
+    "put the flower in the pot", "pour the ball into the cup", "stack the green chair on the red chair",
+    "stack the blue chair on the green chair", "open the microwave door",
+]
+
+
+def test_hashed_language_is_deterministic_and_tells_instructions_apart():
+    enc = HashedTextEncoder(1024)
+    texts = TASK_INSTRUCTIONS + [conditioning_text(k, t) for k in ("pick", "preplace", "place")
+                                 for t in TASK_INSTRUCTIONS[:6]]
+    a, b = enc(texts), HashedTextEncoder(1024)(texts)
+    assert torch.equal(a, b)
+    cos = a @ a.T
+    off = cos[~torch.eye(len(texts), dtype=torch.bool)]
+    assert off.max() < 0.97, f"two instructions look alike: cos {off.max():.3f}"
+    cfg = tiny()
+    lang = LanguageEncoder(cfg)
+    assert lang(texts[:3]).shape == (3, cfg.lang_dim)
+
+
+def test_clip_errors_are_clear(tmp_path):
+    with pytest.raises(ClipUnavailableError, match="not found"):
+        ClipTextEncoder(str(tmp_path / "ViT-B-32.pt"))
+    fake = tmp_path / "ViT-B-32.pt"
+    fake.write_bytes(b"not weights")
+    try:
+        import clip  # noqa: F401
+        pytest.skip("the clip package is installed")
+    except ImportError:
+        pass
+    try:
+        import open_clip  # noqa: F401
+        pytest.skip("the open_clip package is installed")
+    except ImportError:
+        pass
+    with pytest.raises(ClipUnavailableError, match="package"):
+        ImaginationModel(tiny(language="clip", clip_path=str(fake)), "pick")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# generator and sampler
+
+
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+def test_sampler_one_and_n_steps_and_features_once(preset):
+    cfg = tiny(preset)
+    torch.manual_seed(0)
+    B, n = 2, cfg.num_points
+    for kind in ("pick", "place"):
+        model = ImaginationModel(cfg, kind).eval()
+        pa, pb = make_toy_cloud(B, n, 1), make_toy_cloud(B, n, 2)
+        hold = torch.randn(B, n, 3) * 0.05
+        texts = ["pick: a", "pick: b"]
+        x0 = torch.randn(B, 2 * n, 3) * cfg.noise_std
+        out1 = model.sample(pa, pb, texts, steps=1, x0=x0, a_hold=hold if kind == "pick" else None)
+        start = x0.clone()
+        if kind == "pick":
+            start[:, :n] = hold
+        ctx = model.condition(pa, pb, texts)
+        v = model.velocity(start, torch.zeros(B), ctx)
+        expect = start + v
+        if kind == "pick":
+            expect[:, :n] = hold
+        assert torch.allclose(out1, expect, atol=1e-5)
+        calls = {"a": 0, "b": 0}
+        ha = model.phi_a.register_forward_hook(lambda *_: calls.__setitem__("a", calls["a"] + 1))
+        hb = model.phi_b.register_forward_hook(lambda *_: calls.__setitem__("b", calls["b"] + 1))
+        outN, traj = model.sample(pa, pb, texts, steps=7, x0=x0, a_hold=hold if kind == "pick" else None,
+                                  return_trajectory=True)
+        ha.remove(), hb.remove()
+        assert calls == {"a": 1, "b": 1}  # encoders once per generation, not per step
+        assert outN.shape == (B, 2 * n, 3) and len(traj) == 8 and torch.isfinite(outN).all()
+        if kind == "pick":
+            assert torch.equal(outN[:, :n], hold)  # the gripper is held at its canonical positions
+        loss = model(pa, pb, torch.randn(B, 2 * n, 3) * 0.05, texts)
+        assert loss.ndim == 0 and torch.isfinite(loss)
+
+
+def test_pick_loss_ignores_the_gripper_part():
+    cfg = tiny()
+    torch.manual_seed(0)
+    model = ImaginationModel(cfg, "pick")
+    n = cfg.num_points
+    pa, pb = make_toy_cloud(2, n, 1), make_toy_cloud(2, n, 2)
+    target = torch.randn(2, 2 * n, 3) * 0.05
+    x0, t = torch.randn(2, 2 * n, 3) * 0.1, torch.rand(2)
+    other = x0.clone()
+    other[:, :n] += 1.0  # the gripper's noise is replaced by its held positions anyway
+    assert torch.allclose(model(pa, pb, target, ["x", "y"], x0=x0, t=t), model(pa, pb, target, ["x", "y"], x0=other, t=t))
+
+
+def test_overfit_one_sample_to_2mm(toy_pick):
+    """One pick sample, fixed input clouds: the generated object points end < 2 mm (mean) from the target.
+
+    A small member of the cpu family (32 points, width 64) so that it runs in about a minute on a loaded 2-core
+    machine; it typically gets there after 1000-1500 steps."""
+    torch.manual_seed(0)
+    cfg = get_config("cpu", num_points=32, batch_size=16, lr=3e-3, gen_channels=(64, 64, 64),
+                     encoder_channels=(32, 64), encoder_global=64)
+    ds = ImagineDataset(toy_pick, "pick", cfg.num_points, augment=False)
+    item = ds[0]
+    model = ImaginationModel(cfg, "pick")
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=0.0)
+    B, n = cfg.batch_size, cfg.num_points
+    pa, pb = item["pa"].expand(B, -1, -1), item["pb"].expand(B, -1, -1)
+    target = item["target"].expand(B, -1, -1)
+    texts = [item["text"]] * B
+    total, budget = 2400, 150.0
+    t0, err, step = time.perf_counter(), float("inf"), 0
+    while step < total and time.perf_counter() - t0 < budget:
+        for _ in range(150):
+            lr = cfg.lr * min(1.0, (step + 1) / 20) * max(0.02, 0.5 * (1 + math.cos(math.pi * step / 2000)))
+            for g in opt.param_groups:
+                g["lr"] = lr
+            loss = model(pa, pb, target, texts)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+        model.eval()
+        gen = model.sample(pa[:4], pb[:4], texts[:4], steps=10, a_hold=target[:4, :n],
+                           generator=torch.Generator().manual_seed(1))
+        model.train()
+        err = float((gen[:, n:] - target[:4, n:]).norm(dim=-1).mean())
+        if err < 0.002:
+            break
+    assert err < 0.002, f"mean point error {err * 1000:.2f} mm after {step} steps, {time.perf_counter() - t0:.0f} s"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# actions: perfect generations give the ground-truth poses
+
+
+def test_actions_from_a_perfect_generation():
+    gen = torch.Generator().manual_seed(0)
+    obj = make_toy_cloud(1, 200)[0, :, :3].double()
+    grip = make_toy_cloud(1, 150, seed=5)[0, :, :3].double() * 0.5
+    # pick: object observed at world pose W; the grasp G (TCP in the object frame); target = (W G)^-1 P_b
+    W, G = random_rigid(gen), random_rigid(gen)
+    pb_world = transform_points(W, obj)
+    pb_c, c_b = pb_world - pb_world.mean(0), pb_world.mean(0)
+    generated = torch.cat([grip, transform_points(invert_transform(W @ G), pb_world)])
+    _, T_b = fit_parts(grip, pb_c, generated)
+    pose = pick_pose_world(T_b, c_b)
+    r, t = pose_err(pose, W @ G)
+    assert r < 1e-6 and t < 1e-9
+    # place: a at Wa, b at Wb, goal: b at Wa H; the target frame is a's canonical frame
+    Wa, Wb, H = random_rigid(gen), random_rigid(gen), random_rigid(gen)
+    pa_world, pb_world = transform_points(Wa, grip), transform_points(Wb, obj)
+    c_a, c_b = pa_world.mean(0), pb_world.mean(0)
+    shift = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)  # any common shift of the target
+    generated = torch.cat([grip, transform_points(H, obj)]) + shift
+    T_a, T_b = fit_parts(pa_world - c_a, pb_world - c_b, generated)
+    motion = place_motion_world(T_a, T_b, c_a, c_b)
+    r, t = pose_err(motion, Wa @ H @ invert_transform(Wb))
+    assert r < 1e-6 and t < 1e-9
+    assert torch.allclose(translation(c_a)[:3, 3], c_a)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# data set
+
+
+def test_dataset_roundtrip_augmentation_and_kinds(toy_pick, toy_place, tmp_path):
+    samples, attrs = read_training_set(toy_pick, rigid_tol=1e-4)
+    assert attrs["source"] == "ms_imagine.dataset.make_toy_set" and all(s.kind == "pick" for s in samples)
+    out = write_training_set(tmp_path / "copy.h5", samples[:2], {"cameras": ["a", "b"], "voxel_size": 0.004})
+    again, attrs2 = read_training_set(out)
+    assert np.array_equal(again[1].pb, samples[1].pb) and again[1].instruction == samples[1].instruction
+    assert attrs2["cameras"] == '["a", "b"]' and not list(tmp_path.glob(".*tmp*"))
+    tcp = np.eye(4)
+    tcp[2, 3] = 0.1
+    write_training_set(tmp_path / "tcp.h5", samples[:1], {"tcp_in_gripper": tcp.tolist()})
+    assert np.allclose(ImagineDataset(tmp_path / "tcp.h5", "pick", 32).tcp_in_gripper().numpy(), tcp)
+    merged = merge_training_sets([out, tmp_path / "tcp.h5"], tmp_path / "merged.h5")
+    assert len(read_training_set(merged)[0]) == 3
+    torch.manual_seed(0)
+    for path, kind in ((toy_pick, "pick"), (toy_place, "place")):
+        ds = ImagineDataset(path, kind, 128)
+        item = ds[1]
+        s = ds.samples[1]
+        assert item["pa"].shape == (128, 6) and item["pb"].shape == (128, 6) and item["target"].shape == (256, 3)
+        assert item["text"] == conditioning_text(s.kind, s.instruction)
+        # undo the augmentation: R^T x + c is an observed point; T applied to it is its target row
+        for part, T, rot, cloud, rows in (("a", s.Ta, item["rot_a"], s.pa, item["target"][:128]),
+                                          ("b", s.Tb, item["rot_b"], s.pb, item["target"][128:])):
+            x = item["p" + part][:, :3].double() @ rot.double() + torch.from_numpy(cloud[:, :3]).double().mean(0)
+            tgt = transform_points(torch.from_numpy(T).double(), x)
+            if kind == "place":
+                tgt = tgt - torch.from_numpy(s.pab).double().mean(0)
+            assert (tgt - rows.double()).abs().max() < 1e-4, part
+            assert not torch.allclose(rot, torch.eye(3))  # inputs rotated, target not
+        assert set(it.kind for it in ds.samples) <= ({"pick"} if kind == "pick" else {"preplace", "place"})
+    with pytest.raises(TrainingSetError, match="no preplace/place samples"):
+        ImagineDataset(toy_pick, "place", 64)
+
+
+def test_dataset_bad_files_name_the_file(tmp_path, toy_pick):
+    with pytest.raises(FileNotFoundError, match="missing.h5"):
+        ImagineDataset(tmp_path / "missing.h5", "pick", 64)
+    corrupt = tmp_path / "corrupt.h5"
+    corrupt.write_bytes(b"\x89HDF\r\n garbage" * 10)
+    with pytest.raises(TrainingSetError, match="corrupt.h5"):
+        ImagineDataset(corrupt, "pick", 64)
+    wrong = tmp_path / "wrong.h5"
+    with h5py.File(wrong, "w") as f:
+        g = f.create_group("samples/0")
+        g["pa"] = np.zeros((5, 6), np.float32)
+    with pytest.raises(TrainingSetError, match=r"wrong.h5:samples/0: missing"):
+        read_training_set(wrong)
+    s = read_training_set(toy_pick)[0][0]
+    bad = dataclasses.replace(s, pab=s.pab + 0.01)
+    target = tmp_path / "kept.h5"
+    write_training_set(target, [s])
+    with pytest.raises(TrainingSetError, match="not Ta pa U Tb pb"):
+        write_training_set(target, [s, bad])
+    assert len(read_training_set(target)[0]) == 1  # the old file is intact, no temporary left
+    assert not list(tmp_path.glob(".kept.h5.tmp*"))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# checkpoints, training entry point and Policy
+
+
+def test_checkpoint_roundtrip_and_mismatch(tmp_path):
+    cfg = tiny()
+    torch.manual_seed(0)
+    model = ImaginationModel(cfg, "place").eval()
+    path = save_checkpoint(tmp_path / "m.pt", model, step=7, data_summary={"env_ids": {"Toy-v1": 3}, "num_samples": 3})
+    raw = torch.load(path, weights_only=True)  # primitives and tensors only
+    assert raw["step"] == 7 and raw["config"]["name"] == "cpu"
+    loaded = model_from_checkpoint(path, expected_config=cfg, kind="place")
+    pa, pb = make_toy_cloud(1, 64, 1), make_toy_cloud(1, 64, 2)
+    x0 = torch.randn(1, 128, 3) * 0.1
+    assert torch.equal(model.sample(pa, pb, ["t"], steps=3, x0=x0), loaded.sample(pa, pb, ["t"], steps=3, x0=x0))
+    with pytest.raises(ConfigMismatchError, match="gen_channels"):
+        model_from_checkpoint(path, expected_config=cfg.replace(gen_channels=(64, 64)))
+    with pytest.raises(ValueError, match="'place' model"):
+        model_from_checkpoint(path, kind="pick")
+    # non-architecture fields may differ (e.g. the sampling steps)
+    assert model_from_checkpoint(path, expected_config=cfg.replace(sample_steps=5)).cfg.gen_channels == (32, 32)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"nope")
+    with pytest.raises(CheckpointError, match="bad.pt"):
+        load_checkpoint(bad)
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not an ms-imagine"):
+        load_checkpoint(tmp_path / "other.pt")
+
+
+def test_train_cli_resume_and_policy(tmp_path, toy_pick, toy_place):
+    args = tyro.cli(Args, args=["--data", str(toy_pick), "--data", str(toy_pick), "--kind", "pick", "--steps", "3",
+                                "--out", str(tmp_path / "run"), "--batch-size", "2", "--num-points", "64",
+                                "--quiet"])
+    assert args.data == [toy_pick, toy_pick]
+    r = train_main(args)
+    assert r["step"] == 3 and Path(r["model"]).is_file()
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_main(args)
+    r = train_main(dataclasses.replace(args, steps=5, resume=True))
+    ckpt = load_checkpoint(r["checkpoint"])
+    assert ckpt["step"] == 5 and ckpt["data_summary"]["num_samples"] == 24 and "optimizer" in ckpt
+    assert ckpt["data_summary"]["env_ids"] == {"Toy-v1": 24}  # the file was given twice
+    with pytest.raises(ConfigMismatchError, match="encoder"):
+        train_main(dataclasses.replace(args, steps=6, resume=True, config="paper"))
+    rp = train_main(Args(data=[toy_place], kind="place", steps=2, out=tmp_path / "place", batch_size=2, num_points=64,
+                         quiet=True))
+    policy = Policy.from_checkpoints(pick=tmp_path / "run", place=rp["model"], steps=3)
+    s = read_training_set(toy_pick)[0][0]
+    pick = policy.predict_pick(s.pb, s.instruction)
+    assert pick.pose.shape == (4, 4) and abs(np.linalg.det(pick.pose[:3, :3]) - 1) < 1e-9
+    assert pick.generated.shape == (2 * 64, 3) and pick.generated_world.shape == (128, 3)
+    sp = read_training_set(toy_place)[0][0]
+    place = policy.predict_place(sp.pa, sp.pb, sp.instruction, np.eye(4), stage="preplace")
+    assert place.pose.shape == (4, 4) and place.text.startswith("preplace: ")
+    with pytest.raises(ValueError, match="colours"):
+        policy.predict_pick(s.pb[:, :3], s.instruction)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the paper's propositions on a model trained on an augmented toy set
+
+
+@pytest.fixture(scope="module")
+def trained_toy(tmp_path_factory, toy_pick, toy_place):
+    """Picker and placer (cpu config, 64 points) trained briefly on augmented toy sets (the exact propositions hold
+    for any weights; a well-trained model is measured by `python -m ms_imagine.policy.bench`)."""
+    out = tmp_path_factory.mktemp("trained")
+    common = dict(config="cpu", batch_size=8, num_points=64, quiet=True, threads=1)
+    pick = train_main(Args(data=[toy_pick], kind="pick", steps=60, out=out / "pick", **common))
+    place = train_main(Args(data=[toy_place], kind="place", steps=30, out=out / "place", **common))
+    return Policy.from_checkpoints(pick=pick["model"], place=place["model"], steps=10)
+
+
+def test_propositions_exact_on_the_same_points(trained_toy, toy_pick, toy_place):
+    """Invariant encoder + the same noise + the same points (no voxel grid): Prop. 2 (pick) and Prop. 1 (place)
+    hold to float precision, for rigid motions (rotation + translation) of the inputs."""
+    policy = trained_toy
+    policy.voxel_size = 0.0  # the voxel grid is fixed in space, so it would pick other points after a rotation
+    gen = torch.Generator().manual_seed(7)
+    s = read_training_set(toy_pick)[0][0]
+    pb = torch.from_numpy(s.pb).double()
+    n = policy.pick_model.cfg.num_points
+    pb = pb[:n]  # exactly num_points points: resampling is then a seeded permutation of the same points
+    policy.generator.manual_seed(0)
+    base = policy.predict_pick(pb, s.instruction)
+    for _ in range(3):
+        g = random_rigid(gen)
+        moved = torch.cat([transform_points(g, pb[:, :3]), pb[:, 3:]], 1)
+        policy.generator.manual_seed(0)
+        pred = policy.predict_pick(moved, s.instruction)
+        r, t = pose_err(pred.pose, g.numpy() @ base.pose)
+        assert r < 1e-3 and t < 1e-6, (r, t)
+    sp = read_training_set(toy_place)[0][0]
+    pa, pb = torch.from_numpy(sp.pa[:n]).double(), torch.from_numpy(sp.pb[:n]).double()
+    policy.generator.manual_seed(0)
+    base = policy.predict_place(pa, pb, sp.instruction, np.eye(4))
+    for _ in range(3):
+        ga, gb = random_rigid(gen), random_rigid(gen)
+        pa2 = torch.cat([transform_points(ga, pa[:, :3]), pa[:, 3:]], 1)
+        pb2 = torch.cat([transform_points(gb, pb[:, :3]), pb[:, 3:]], 1)
+        policy.generator.manual_seed(0)
+        pred = policy.predict_place(pa2, pb2, sp.instruction, np.eye(4))
+        expect = ga.numpy() @ base.motion @ np.linalg.inv(gb.numpy())
+        r, t = pose_err(pred.motion, expect)
+        assert r < 1e-3 and t < 1e-6, (r, t)
+    policy.voxel_size = None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("MS_IMAGINE_DDP_TEST") != "1", reason="set MS_IMAGINE_DDP_TEST=1 (about 30 s)")
+def test_torchrun_ddp_two_processes(tmp_path, toy_pick):
+    """The same entry point under torchrun runs data-parallel (gloo on CPU) and writes one checkpoint."""
+    import subprocess
+    import sys
+
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [str(torchrun), "--nproc-per-node", "2", "-m", "ms_imagine.policy.train", "--data", str(toy_pick),
+           "--kind", "pick", "--steps", "4", "--out", str(tmp_path / "ddp"), "--batch-size", "2",
+           "--num-points", "64", "--threads", "1", "--quiet"]
+    subprocess.run(cmd, check=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    ckpt = load_checkpoint(tmp_path / "ddp" / "checkpoint.pt")
+    assert ckpt["step"] == 4 and ckpt["extra"]["world_size"] == 2
+    assert not any(k.startswith("module.") for k in ckpt["model"])
