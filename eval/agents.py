@@ -83,8 +83,14 @@ class ImagineAgent:
         imaginations.append(grasp)
         pick_pose = grasp.pose
 
+        predicted: dict = {}
+
         def place_pose(stage: str):
             def compute():
+                # the executor may ask again (a corrective move); without new observations a second generation
+                # would only resample the noise, so each stage is generated once
+                if stage in predicted:
+                    return predicted[stage]
                 if self.reobserve:
                     if not after_lift:  # one render serves preplace and place
                         after_lift["clouds"] = self._clouds(env)
@@ -97,7 +103,8 @@ class ImagineAgent:
                     im = self.policy.predict_place(clouds["a"], clouds["b"], text[stage], pick_pose, stage=stage,
                                                    steps=self.steps)
                 imaginations.append(im)
-                return matrix_to_pose(im.pose)
+                predicted[stage] = matrix_to_pose(im.pose)
+                return predicted[stage]
 
             return compute
 
