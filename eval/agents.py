@@ -7,6 +7,12 @@ the shared motion-planned executor (ms_imagine.planning). The evaluation loop on
 - `ImagineAgent`: the Imagination Policy. It renders the cameras once at the first frame, segments P_a and P_b
   with the task's roles, asks the pick generator for the grasp and the place generator for preplace and place.
   With `reobserve=True` it renders again after the lift and plans the place from the object as held.
+
+Multi-cycle tasks (``base.num_cycles > 1``, e.g. StackThreeChairs-v1) run pick / preplace / place once per cycle
+(`run_cycles`): ``base.set_cycle(k)`` points the roles at cycle k, the agent re-observes the scene (renders only
+at that decision point), and a fresh executor plans around the cycle's placement. Tasks with
+``PLACE_MOTION == "screw"`` (OpenMicrowave-v1) reach the place key-frame along the screw from the grasp
+(`ScrewPlaceExecutor`): for a door held by its handle that is the hinge arc.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from typing import Optional, Protocol
 import numpy as np
 
 from ms_imagine.geometry import matrix_to_pose, pose_to_matrix
-from ms_imagine.planning import ExecConfig, ExecResult, execute_keyframes
+from ms_imagine.planning import ExecConfig, ExecResult, KeyframeExecutor, execute_keyframes
 
 
 @dataclass
@@ -43,6 +49,128 @@ def _exec_config(env) -> Optional[ExecConfig]:
     return EXPERT_CONFIGS.get(spec.id if spec is not None else "", None)
 
 
+def _sp(pose):
+    from mani_skill.utils.structs.pose import Pose, to_sapien_pose
+
+    return to_sapien_pose(pose) if isinstance(pose, Pose) else pose
+
+
+def screw_interpolation(T0: np.ndarray, T1: np.ndarray, max_angle: float, max_dist: float) -> list[np.ndarray]:
+    """Poses along the screw motion (world frame) from T0 to T1 (4x4), ending at T1, in steps of at most max_angle
+    rad and max_dist m: T(s) = rotation by s * angle about the screw axis, plus s * the translation along it."""
+    from scipy.spatial.transform import Rotation
+
+    Trel = T1 @ np.linalg.inv(T0)
+    R, t = Trel[:3, :3], Trel[:3, 3]
+    rv = Rotation.from_matrix(R).as_rotvec()
+    angle = float(np.linalg.norm(rv))
+    dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+    n = max(1, int(np.ceil(max(angle / max_angle, dist / max_dist))))
+    out = []
+    if angle < 1e-6:  # pure translation
+        for i in range(1, n + 1):
+            T = T0.copy()
+            T[:3, 3] += t * i / n
+            out.append(T)
+        return out
+    w = rv / angle
+    along = float(t @ w)
+    c = np.linalg.lstsq(np.eye(3) - R, t - along * w, rcond=None)[0]  # a point on the screw axis
+    for i in range(1, n + 1):
+        s = i / n
+        Rs = Rotation.from_rotvec(s * angle * w).as_matrix()
+        Ts = np.eye(4)
+        Ts[:3, :3] = Rs
+        Ts[:3, 3] = c - Rs @ c + s * along * w
+        out.append(Ts @ T0)
+    out[-1] = T1.copy()
+    return out
+
+
+class ScrewPlaceExecutor(KeyframeExecutor):
+    """KeyframeExecutor whose place stage follows the screw (constant twist, in the world frame) from the TCP pose
+    after the pick to the place pose, in steps of at most ``max_angle`` / ``max_dist``, each a straight screw move
+    without collision checks. For a place pose R_hinge(angle) * grasp that screw is the rotation about the hinge:
+    the door's arc. (Candidate for ms_imagine.planning.)"""
+
+    max_angle: float = np.deg2rad(15.0)
+    max_dist: float = 0.03
+
+    def place_screw(self, place_pose) -> bool:
+        import sapien
+
+        if self.failed_stage:
+            return False
+        self._set_obstacles(include_moved=False)
+        goal = _sp(place_pose() if callable(place_pose) else place_pose)
+        T0 = self.base.agent.tcp.pose.sp.to_transformation_matrix()
+        path = screw_interpolation(T0, goal.to_transformation_matrix(), self.max_angle, self.max_dist)
+        for T in path:
+            if not self._move("place", sapien.Pose(T), collide=False, linear_only=True):
+                return False
+        self.keyframe_steps["place"] = self.steps
+        if not self.cfg.release:
+            self._hold()
+            return True
+        self.solver.hold_gripper(self.solver.OPEN, self.cfg.gripper_steps)
+        retreat = self.base.agent.tcp.pose.sp * sapien.Pose([0, 0, -self.cfg.retreat_dist])
+        if not self._move("retreat", retreat, collide=False, linear_only=True):  # as place(): back, else up
+            up = sapien.Pose([0, 0, self.cfg.retreat_dist]) * self.base.agent.tcp.pose.sp
+            self.failed_stage = None
+            if not self._move("retreat", up, collide=False, linear_only=True):
+                return False
+        self._hold()
+        return True
+
+
+def run_cycles(env, decide, cfg: Optional[ExecConfig] = None) -> ExecResult:
+    """Run every pick-place cycle of the task on a reset env. ``decide(k)`` (called after ``set_cycle(k)``, so it
+    sees the cycle's roles) returns (pick, preplace, place): poses, or callables evaluated when the arm gets there;
+    preplace / place may be None where the cycle has no such key-frame. Each cycle gets its own executor (its
+    collision world is the cycle's placement). The result is the last cycle's, with every cycle's key-frame steps
+    (named by Keyframe.key) and the failed stage suffixed "_k" after cycle 0; a failed cycle ends the episode."""
+    base = env.unwrapped
+    steps: dict = {}
+    res = None
+    for k in range(base.num_cycles):
+        base.set_cycle(k)
+        kinds = {kf.kind for kf in base.cycle_keyframes(k)}
+        ex = (ScrewPlaceExecutor if base.PLACE_MOTION == "screw" else KeyframeExecutor)(env, cfg)
+        try:
+            pick, preplace, place = decide(k)
+            if ex.pick(pick() if callable(pick) else pick) and "place" in kinds:
+                if base.PLACE_MOTION == "screw":
+                    ex.place_screw(place)
+                else:
+                    ex.place(preplace, place)
+        except Exception as e:  # noqa: BLE001 - as execute_keyframes: a broken plan must not kill an evaluation
+            ex.failed_stage = ex.failed_stage or f"error: {type(e).__name__}: {e}"
+        res = ex.result()
+        steps.update({(kind if k == 0 else f"{kind}_{k}"): v for kind, v in res.keyframe_steps.items()})
+        if res.failed_stage is not None:
+            if k:
+                res.failed_stage = f"{res.failed_stage}_{k}"
+                res.message = f"could not plan stage {res.failed_stage!r}"
+            break
+    res.keyframe_steps = steps
+    return res
+
+
+def expert_cycles(env, cfg: Optional[ExecConfig] = None) -> ExecResult:
+    """The ground-truth key-frames of every cycle (preplace / place from the actual grasp) on a reset env."""
+    base = env.unwrapped
+
+    def decide(k):
+        return (base.keyframe_tcp_poses()["pick"], lambda: base.keyframe_tcp_poses()["preplace"],
+                lambda: base.keyframe_tcp_poses()["place"])
+
+    return run_cycles(env, decide, cfg)
+
+
+def _multi_stage(base) -> bool:
+    return base.num_cycles > 1 or base.PLACE_MOTION != "transport"
+
+
 class ExpertAgent:
     """Ground-truth key-frame poses from the simulator state, through the same execution as the policy."""
 
@@ -50,6 +178,8 @@ class ExpertAgent:
 
     def run_episode(self, env) -> AgentResult:
         base = env.unwrapped
+        if _multi_stage(base):
+            return AgentResult(expert_cycles(env, _exec_config(env)))
         pick = base.keyframe_tcp_poses()["pick"]
         res = execute_keyframes(env, pick, lambda: base.keyframe_tcp_poses()["preplace"],
                                 lambda: base.keyframe_tcp_poses()["place"], _exec_config(env))
@@ -74,10 +204,23 @@ class ImagineAgent:
 
     def run_episode(self, env) -> AgentResult:
         base = env.unwrapped
+        imaginations: list = []
+        if _multi_stage(base):
+            def decide(k):
+                pick, fns = self._cycle(env, k, imaginations)
+                return pick, fns.get("preplace"), fns.get("place")
+
+            return AgentResult(run_cycles(env, decide, _exec_config(env)), imaginations)
+        pick, fns = self._cycle(env, 0, imaginations)
+        res = execute_keyframes(env, pick, fns["preplace"], fns["place"], _exec_config(env))
+        return AgentResult(res, imaginations)
+
+    def _cycle(self, env, k: int, imaginations: list):
+        """Observe, predict the grasp of cycle k; return it and the place-stage callables {stage: fn}."""
+        base = env.unwrapped
         # per-step language, as in the authors' data: "pick up the wine by the neck", "place the wine on the rack"
-        text = {k.kind: k.instruction for k in base.keyframes(0)}
-        clouds = self._clouds(env)  # the only render before the grasp
-        imaginations = []
+        text = {kf.kind: kf.instruction for kf in base.cycle_keyframes(k)}
+        clouds = self._clouds(env)  # the only render before the grasp (of this cycle)
         after_lift: dict = {}
         grasp = self.policy.predict_pick(clouds["b"], text["pick"], steps=self.steps)
         imaginations.append(grasp)
@@ -108,6 +251,4 @@ class ImagineAgent:
 
             return compute
 
-        res = execute_keyframes(env, matrix_to_pose(pick_pose), place_pose("preplace"), place_pose("place"),
-                                _exec_config(env))
-        return AgentResult(res, imaginations)
+        return matrix_to_pose(pick_pose), {s: place_pose(s) for s in ("preplace", "place")}

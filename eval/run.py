@@ -123,7 +123,8 @@ def std_err(values: list[float]) -> float:
 
 
 def _stage_metrics(info: dict) -> dict:
-    """Per-stage success flags a multi-stage task reports (keys ending in _success, besides success)."""
+    """Per-stage success flags a multi-stage task reports (keys ending in _success, besides success; multi-cycle
+    tasks: cycle1_success, cycle2_success, ...), read from evaluate() after the episode."""
     return {k: bool(np.asarray(v).reshape(-1)[0]) for k, v in info.items() if k.endswith("_success")}
 
 
@@ -146,6 +147,8 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
               episode_len=min(log.steps, max_steps), wall_s=round(time.time() - t0, 3),
               failed_stage=failed_stage, error=error, instruction=env.unwrapped.instruction[0],
               **_stage_metrics({k: v for k, v in info.items()}))
+    if result is not None:  # the step at which each key-frame (of each cycle: "pick_1", ...) was reached
+        ep["keyframe_steps"] = {k: int(v) for k, v in result.exec.keyframe_steps.items()}
     if image_path is not None and result is not None and result.imaginations:
         from ms_imagine.eval.plots import imagination_png
 
@@ -276,8 +279,9 @@ def main(args: Args) -> int:
     for env_id in env_ids:
         res = evaluate_task(args, env_id, policies)
         results.append(res)
+        stages = "".join(f"  {k}: {v:.4f}" for k, v in res.get("stages", {}).items())  # multi-stage tasks
         print(f"{env_id}: success_once: {res['success_once']:.4f} +- {res['std_err']:.4f}  "
-              f"success_at_end: {res['success_at_end']:.4f}  episode_len: {res['episode_len']:.1f}")
+              f"success_at_end: {res['success_at_end']:.4f}  episode_len: {res['episode_len']:.1f}{stages}")
         if res["interrupted"]:
             break
     if len(results) > 1:

@@ -67,11 +67,23 @@ def solve_pick_only(env, seed: Optional[int] = None, cfg: Optional[ExecConfig] =
 
 
 def get_expert(env_id: str) -> Callable:
-    """The registered expert of env_id, else the generic key-frame expert."""
+    """The registered expert of env_id (tasks register theirs with ``register_expert`` when ms_imagine.tasks is
+    imported), else the generic key-frame expert."""
+    import ms_imagine.tasks  # noqa: F401 - registers the task-specific experts
+
     return EXPERTS.get(env_id, solve_keyframes)
 
 
-EXPERTS["PhoneOnBase-v1"] = solve_keyframes
-EXPERTS["StackWine-v1"] = solve_keyframes
 EXPERTS["PickPart-v1"] = solve_pick_only
 EXPERT_CONFIGS["PickPart-v1"] = ExecConfig(lift_height=0.15)  # m: a 10 cm lift is the success threshold
+# RLBench's lifts; the held plate / roll is carried over the placement (see ExecConfig.carry_height), with 8 mm of
+# obstacle clearance for the arm's tracking lag at speed
+EXPERT_CONFIGS["PutPlateInColoredDishRack-v1"] = ExecConfig(lift_height=0.15, carry_height=0.42, obstacle_radius=0.008)
+EXPERT_CONFIGS["PutToiletRollOnStand-v1"] = ExecConfig(lift_height=0.075, carry_height=0.40, obstacle_radius=0.008)
+# Insertions into a slot / a socket: straight-line execution (see ms_imagine.planning, ExecConfig.straight_lines); the
+# attached box grown 1 cm for the arm's lag at the end of the 22 cm knife; the place line at half speed
+EXPERT_CONFIGS["PutKnifeInKnifeBlock-v1"] = ExecConfig(lift_height=0.15, straight_lines=True, attach_margin=0.01,
+                                                       place_slow=2.0)
+EXPERT_CONFIGS["PlugChargerInPowerSupply-v1"] = ExecConfig(straight_lines=True, attach_margin=0.01, place_slow=2.0)
+EXPERT_CONFIGS["MugTree-v1"] = ExecConfig(hold_steps=40)  # the released mug swings on the branch, then rests
+EXPERT_CONFIGS["PourBall-v1"] = ExecConfig(release=False, hold_steps=30)  # pour: keep the cup, let the ball settle

@@ -11,6 +11,16 @@ or in one call ``execute_keyframes(env, pick, preplace, place)``, where any pose
 when the arm is about to go there (so a policy or the expert can use the actual grasp). A stage that cannot be planned
 ends the episode with ``failed_stage`` set; nothing raises for planning failures.
 
+Two ways to execute the approach and insertion moves (``ExecConfig.straight_lines``):
+
+- default: the pre-pick / preplace poses are reached by a screw motion or an RRT path to the IK solution nearest the
+  current configuration; pick, lift, place and retreat are mplib screw motions.
+- ``straight_lines=True`` (tight insertions: a knife into a slot, charger prongs into a socket): the pre-pick and
+  preplace poses are reached in an arm configuration chosen from the pick / place pose, from which the straight line
+  to it is feasible, and pick, lift, place and retreat are straight TCP lines (chained IK every 4 mm) with load
+  compensation. mplib's screw integrates the twist open loop and drifts 3-7 mm over a 10-16 cm move, and the PD arm
+  holding a load settles a few mm short of its targets: both are more than a slot's or a socket hole's clearance.
+
 Conventions: poses are sapien.Pose (or a batched ManiSkill Pose, sub-env 0) of the Panda TCP (``panda_hand_tcp``,
 z = approach, y = finger closing direction) in the world frame. CPU simulation, one sub-env.
 """
@@ -89,11 +99,27 @@ class ExecConfig:
     ik_samples: int = 40
     """random restarts of mplib's IK when choosing an RRT goal configuration"""
     collision_roles: tuple[str, ...] = ("a",)
-    """roles whose (sampled collision-shape) points the planner avoids; the table top is always added"""
+    """roles whose (sampled collision-shape) points the planner avoids; the table top and the task's
+    ``obstacle_entities()`` are always added"""
+    obstacle_radius: float = 0.004
+    """m, radius of each obstacle point: the clearance the planner keeps"""
+    carry_height: Optional[float] = None
+    """m, world TCP height for the transport to preplace: when set, the hand goes straight up to it, turns in place to
+    the preplace orientation, moves level above the preplace pose and descends (mplib 0.1.1's attached box does not
+    register collisions, so a free RRT path cannot be trusted to keep a large held object clear of the placement)"""
     attach_object: bool = True
     """model the grasped object (its oriented bounding box) as attached to the hand while transporting"""
+    attach_margin: Optional[float] = None
+    """m added on every side of the attached bounding box; None: the box grown by 2 %.  The PD arm lags about a
+    centimetre off a fast RRT path at the end of a long held object (a 22 cm knife)"""
+    straight_lines: bool = False
+    """straight-line execution for tight insertions (see the module docstring): approach configurations chosen from
+    the pick / place pose, pick / lift / place / retreat as load-compensated straight TCP lines"""
+    place_slow: float = 1.0
+    """with straight_lines: the place line runs this many times its time-optimal duration (the arm lags less)"""
     place_linear: bool = True
-    """preplace -> place as a straight screw motion without collision checks (contact is intended)"""
+    """preplace -> place as a straight screw motion without collision checks (contact is intended); with
+    straight_lines the place move is always a straight line without collision checks"""
     release: bool = True
     """open the gripper at the place key-frame and retreat; False keeps holding the object there (e.g. pouring)"""
     hold_steps: int = 0
@@ -116,6 +142,18 @@ class ExecResult:
 
 def _sp(pose: PoseLike) -> sapien.Pose:
     return to_sapien_pose(pose) if isinstance(pose, Pose) else pose
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+    """Spherical interpolation of wxyz unit quaternions."""
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + t * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = np.arccos(d)
+    return (np.sin((1 - t) * th) * q0 + np.sin(t * th) * q1) / np.sin(th)
 
 
 def entity_points(entity, n: int = 1500, seed: int = 0) -> np.ndarray:
@@ -173,7 +211,8 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
         """(position m, angle rad) error between a plan's final TCP pose (forward kinematics) and ``pose``."""
         pl = self.planner
         q = self._qpos().copy()
-        q[pl.move_group_joint_indices] = plan["position"][-1]
+        if len(plan["position"]):
+            q[pl.move_group_joint_indices] = plan["position"][-1]
         pl.pinocchio_model.compute_forward_kinematics(q)
         got = pl.pinocchio_model.get_link_pose(pl.link_name_2_idx[pl.move_group])
         want = pl.transform_goal_to_wrt_base(np.concatenate([pose.p, pose.q]))
@@ -191,15 +230,7 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
         status, sols = pl.IK(goal, q0.copy(), n_init_qpos=self.cfg.ik_samples)
         if status != "Success" or not sols:
             return None
-        idx = pl.move_group_joint_indices
-        lim = np.asarray(pl.joint_limits)[: len(idx)]
-
-        def cost(q):
-            qq = np.asarray(q)[idx]
-            margin = np.minimum(qq - lim[:, 0], lim[:, 1] - qq)
-            return np.abs(qq - q0[idx]).sum() + 5.0 * np.clip(0.35 - margin, 0, None).sum()
-
-        return min(sols, key=cost)
+        return min(sols, key=self.ik_cost(q0))
 
     def plan_rrt(self, pose: sapien.Pose, collide: bool, attach: bool):
         with _quiet():
@@ -219,7 +250,78 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
                     return r
         return None
 
+    def ik_cost(self, q0: np.ndarray):
+        """Cost of an IK solution: distance from ``q0``, penalising joints within 0.35 rad of their limits."""
+        pl = self.planner
+        idx = pl.move_group_joint_indices
+        lim = np.asarray(pl.joint_limits)[: len(idx)]
+
+        def cost(q):
+            qq = np.asarray(q)[idx]
+            margin = np.minimum(qq - lim[:, 0], lim[:, 1] - qq)
+            return np.abs(qq - q0[idx]).sum() + 5.0 * np.clip(0.35 - margin, 0, None).sum()
+
+        return cost
+
+    def plan_line(self, pose: sapien.Pose, q_start=None, step: float = 0.004):
+        """A joint path along which the TCP moves on a straight line (slerped rotation) from its pose at ``q_start``
+        (default: the current configuration) to the world pose ``pose``: IK chained waypoint by waypoint every
+        ``step`` m / 0.02 rad, then time-parameterised. No collision checks (contact is intended).
+        Returns (plan dict with a non-empty "position", final full qpos), or None when a waypoint has no IK
+        solution, leaves the joint limits or jumps."""
+        pl = self.planner
+        idx = pl.move_group_joint_indices
+        ee = pl.link_name_2_idx[pl.move_group]
+        q = np.asarray(self._qpos() if q_start is None else q_start, dtype=np.float64).copy()
+        pl.pinocchio_model.compute_forward_kinematics(q)
+        start = np.asarray(pl.pinocchio_model.get_link_pose(ee))
+        goal = np.asarray(pl.transform_goal_to_wrt_base(np.concatenate([pose.p, pose.q])))
+        dist = float(np.linalg.norm(goal[:3] - start[:3]))
+        ang = 2 * float(np.arccos(min(1.0, abs(float(np.dot(start[3:], goal[3:]))))))
+        n = int(max(2, np.ceil(dist / step), np.ceil(ang / 0.02)))
+        lim = np.asarray(pl.joint_limits)[: len(idx)]
+        path = [q[idx].copy()]
+        for i in range(1, n + 1):
+            t = i / n
+            target = np.concatenate([start[:3] + t * (goal[:3] - start[:3]), _slerp(start[3:], goal[3:], t)])
+            q_new, ok, _ = pl.pinocchio_model.compute_IK_CLIK(ee, target, q.copy())
+            q_new = np.asarray(q_new)
+            qi = q_new[idx]
+            off_limits = (qi < lim[:, 0] - 1e-3).any() or (qi > lim[:, 1] + 1e-3).any()
+            if not ok or off_limits or np.abs(qi - path[-1]).max() > 0.2:  # (a jump: IK switched branches)
+                return None
+            q = q_new
+            path.append(qi.copy())
+        path = np.vstack(path)
+        keep = np.r_[True, np.abs(np.diff(path, axis=0)).max(1) > 1e-6]
+        if keep.sum() < 2:  # already there
+            return dict(status="Success", position=path[-1:]), q
+        try:
+            times, pos, vel, acc, duration = pl.TOPP(path[keep], self.base_env.control_timestep)
+        except RuntimeError:  # toppra cannot parameterise (near-degenerate path)
+            return None
+        if len(pos) == 0:  # shorter than one control step: TOPP returns an empty path
+            return dict(status="Success", position=path[-1:]), q
+        return dict(status="Success", time=times, position=pos, velocity=vel, acceleration=acc, duration=duration), q
+
+    def path_collides(self, positions: np.ndarray, attach: bool, max_step: float = 0.01) -> bool:
+        """Whether a joint path (N, dof) hits the obstacle points (or, with ``attach``, the held object does)
+        anywhere, checked every ``max_step`` rad; RRTConnect validates its edges more coarsely, which lets a held
+        22 cm knife sweep through a 4 cm knife block."""
+        pl = self.planner
+        pl.planning_world.set_use_point_cloud(True)
+        pl.planning_world.set_use_attach(attach)
+        for a, b in zip(positions[:-1], positions[1:]):
+            n = int(np.ceil(np.abs(b - a).max() / max_step))
+            for t in np.arange(1, n + 1) / max(n, 1):
+                pl.planning_world.set_qpos_all(a + t * (b - a))
+                if pl.planning_world.collide():
+                    return True
+        return False
+
     def run(self, plan, refine: int = 0):
+        if len(plan["position"]) == 0:  # mplib returns an empty path when the goal is where the arm already is
+            return self.last_info
         obs, rew, term, trunc, info = self.follow_path(plan, refine_steps=refine)
         self.last_info = info
         return info
@@ -245,6 +347,8 @@ class KeyframeExecutor:
         self.solver = _QuietSolver(env, self.cfg)
         self.keyframe_steps: dict[str, int] = {}
         self.failed_stage: Optional[str] = None
+        # straight_lines: joint offset by which the PD arm holding its load settles short of its targets
+        self._load_offset = np.zeros(len(self.solver.planner.move_group_joint_indices))
         if obstacle_points is None:
             obstacle_points = self._scene_obstacles()
         self.obstacles = obstacle_points
@@ -257,19 +361,23 @@ class KeyframeExecutor:
         for role in self.cfg.collision_roles:
             for e in roles.get(role, []):
                 pts.append(entity_points(e))
+        extra = getattr(self.base, "obstacle_entities", None)
+        for e in (extra() if extra is not None else []):
+            pts.append(entity_points(e, 800))
         return np.concatenate(pts)
 
     def _set_obstacles(self, include_moved: bool):
-        """Load the world-frame obstacle points (plus the moved object's) into mplib, which wants them in the
-        robot-base frame."""
+        """Load the world-frame obstacle points (plus the moved object's) into mplib.  ManiSkill's Panda solver gives
+        mplib the robot's base pose, so mplib's planning world is the world frame (checked with a grid of points
+        around the hand: they collide given in world coordinates, not in base coordinates)."""
         pts = self.obstacles
         if include_moved:
             pts = np.concatenate([pts, entity_points(self.base.moved_object, 600)])
-        T = self.base.agent.robot.pose.sp.inv().to_transformation_matrix()
-        self.solver.planner.update_point_cloud(pts @ T[:3, :3].T + T[:3, 3], radius=0.004)
+        self.solver.planner.update_point_cloud(pts, radius=self.cfg.obstacle_radius)
 
     def _attach_moved_object(self):
-        """Attach the moved object's oriented bounding box (in the TCP frame) to the hand for planning."""
+        """Attach the moved object's oriented bounding box (in the TCP frame, grown by cfg.attach_margin on every
+        side, or by 2 %) to the hand for planning."""
         from ms_imagine.tasks.base import collision_mesh
 
         obj = self.base.moved_object
@@ -279,7 +387,9 @@ class KeyframeExecutor:
         T_tcp_obj = (self.base.agent.tcp.pose.sp.inv() * obj.pose.sp).to_transformation_matrix()
         T = T_tcp_obj @ T_obj_box
         box = sapien.Pose(T)
-        self.solver.planner.update_attached_box(np.asarray(obb.primitive.extents) * 1.02, np.concatenate([box.p, box.q]))
+        ext = np.asarray(obb.primitive.extents)
+        ext = ext * 1.02 if self.cfg.attach_margin is None else ext + 2 * self.cfg.attach_margin
+        self.solver.planner.update_attached_box(ext, np.concatenate([box.p, box.q]))
 
     # ----------------------------------------------------------------------------------------- motions
     @property
@@ -313,12 +423,76 @@ class KeyframeExecutor:
             self.solver.run(fix, refine=self.cfg.settle_steps)
         return True
 
+    def _line(self, stage: str, pose: sapien.Pose, slow: float = 1.0, fixes: int = 2) -> bool:
+        """Straight TCP line to ``pose`` (``_QuietSolver.plan_line``) at ``slow`` times its time-optimal duration,
+        load-compensated: the commanded path is shifted by the joint offset at which the arm settled at the end of
+        the previous lines, and the end is re-commanded (``fixes`` times at most) until the arm sits on it. Falls back
+        to a screw move where the line has no IK solution."""
+        plan = self.solver.plan_line(pose)
+        dof = len(self._load_offset)
+        if plan is None:
+            ep, er = self.solver.end_error({"position": self.solver._qpos()[None, :dof]}, pose)
+            if ep < 1e-3 and er < 1e-2:  # (nearly) there
+                return True
+            return self._move(stage, pose, collide=False, linear_only=True)
+        pos = plan[0]["position"]
+        if slow > 1.0 and len(pos) > 1:
+            t = np.linspace(0, len(pos) - 1, int(np.ceil((len(pos) - 1) * slow)) + 1)
+            pos = np.stack([np.interp(t, np.arange(len(pos)), pos[:, j]) for j in range(pos.shape[1])], 1)
+        self.solver.run(dict(position=pos + self._load_offset), refine=self.cfg.settle_steps)
+        for _ in range(fixes):
+            err = pos[-1] - self.solver._qpos()[:dof]
+            if np.abs(err).max() < 2e-4:
+                break
+            self._load_offset += err
+            self.solver.run(dict(position=(pos[-1] + self._load_offset)[None]), refine=self.cfg.settle_steps)
+        return True
+
+    def _approach_for_line(self, stage: str, target: sapien.Pose, above: sapien.Pose, attach: bool,
+                           then: sapien.Pose) -> bool:
+        """Go to ``above`` in an arm configuration from which the straight line to ``target`` is feasible: of the IK
+        solutions at ``target`` (nearest the current configuration first), the first from which straight lines lead
+        to ``above`` and to ``then`` (the move after the target: lift, retreat) and whose end at ``above`` is
+        collision-free, reached by an RRT path checked densely (``path_collides``). The nearest IK solution at
+        ``above`` (``_move``) often runs into a joint limit along the line on long reaches; ``_move`` is the
+        fallback when no such configuration is found."""
+        solver, pl = self.solver, self.solver.planner
+        q0 = solver._qpos()
+        idx = pl.move_group_joint_indices
+        with _quiet():
+            pl.planning_world.set_use_point_cloud(False)  # the fingers or the object touch things at the target
+            pl.planning_world.set_use_attach(False)
+            goal = pl.transform_goal_to_wrt_base(np.concatenate([target.p, target.q]))
+            status, sols = pl.IK(goal, q0.copy(), n_init_qpos=self.cfg.ik_samples)
+            for q in sorted(sols, key=solver.ik_cost(q0)) if status == "Success" and sols else []:
+                up = solver.plan_line(above, q_start=q)
+                if up is None or solver.plan_line(then, q_start=q) is None:
+                    continue
+                q_above = up[1][idx]
+                pl.planning_world.set_use_point_cloud(True)
+                pl.planning_world.set_use_attach(attach)
+                pl.planning_world.set_qpos_all(q_above)
+                if pl.planning_world.collide_full():
+                    continue
+                for _ in range(2 * self.cfg.rrt_attempts):
+                    r = pl.plan_qpos_to_qpos(
+                        [q_above], q0, time_step=self.base.control_timestep, use_point_cloud=True, use_attach=attach,
+                        planning_time=self.cfg.rrt_time,
+                    )
+                    ok = r["status"] == "Success"
+                    if ok and not solver.path_collides(np.vstack([q0[idx], r["position"]]), attach):
+                        solver.run(r, refine=self.cfg.settle_steps)  # (run skips an empty path: already there)
+                        return True
+        return self._move(stage, above, collide=True, attach=attach)
+
     def pick(self, pick_pose: PoseLike) -> bool:
         """pre-pick, pick, close, lift. Returns False (and sets failed_stage) if a motion cannot be planned."""
         if self.failed_stage:
             return False
         pick = _sp(pick_pose)
         pre = pick * sapien.Pose([0, 0, -self.cfg.pre_pick_dist])
+        if self.cfg.straight_lines:
+            return self._pick_straight(pick, pre)
         self._set_obstacles(include_moved=True)
         if not self._move("pre_pick", pre, collide=True):
             return False
@@ -338,6 +512,23 @@ class KeyframeExecutor:
         self.solver.run(plan, refine=self.cfg.settle_steps)
         return True
 
+    def _pick_straight(self, pick: sapien.Pose, pre: sapien.Pose) -> bool:
+        """pick() with cfg.straight_lines: pre-pick in a configuration chosen from the pick pose, then lines."""
+        lift_of = sapien.Pose([0, 0, self.cfg.lift_height])
+        self._set_obstacles(include_moved=True)
+        if not self._approach_for_line("pre_pick", pick, pre, False, lift_of * pick):
+            return False
+        self._set_obstacles(include_moved=False)
+        if not self._line("pick", pick):
+            return False
+        self.keyframe_steps["pick"] = self.steps
+        self.solver.hold_gripper(self.solver.CLOSED, self.cfg.gripper_steps)
+        lift = lift_of * self.base.agent.tcp.pose.sp
+        if not self._line("lift", lift) and not self._move("lift", lift, collide=True):
+            return False
+        self.failed_stage = None  # (a line that fell back to a failed screw before the RRT lift succeeded)
+        return True
+
     def place(self, preplace_pose: PoseOrFn, place_pose: PoseOrFn) -> bool:
         """preplace, place, open, retreat. Either pose may be a callable, evaluated when the arm gets to it (so a
         ground-truth place pose can follow how the object actually sits in the hand at the preplace pose)."""
@@ -347,7 +538,11 @@ class KeyframeExecutor:
         if attach:
             self._attach_moved_object()
         self._set_obstacles(include_moved=False)
+        if self.cfg.straight_lines:
+            return self._place_straight(preplace_pose, place_pose, attach)
         pre = _sp(_resolve(preplace_pose))
+        if self.cfg.carry_height is not None:
+            self._carry_over(pre, attach)
         if not self._move("preplace", pre, collide=True, attach=attach):
             return False
         if callable(preplace_pose):  # the object may have shifted in the hand on the way: servo once more
@@ -377,6 +572,52 @@ class KeyframeExecutor:
                 return False
         self._hold()
         return True
+
+    def _place_straight(self, preplace_pose: PoseOrFn, place_pose: PoseOrFn, attach: bool) -> bool:
+        """place() with cfg.straight_lines: the place pose is resolved first, the preplace pose is reached in a
+        configuration from which the straight line to it is feasible, then preplace (again, from the grasp as it is
+        there), place (cfg.place_slow), open and retreat are straight lines."""
+        back = sapien.Pose([0, 0, -self.cfg.retreat_dist])
+        place = _sp(_resolve(place_pose))
+        pre = _sp(_resolve(preplace_pose))
+        if self.cfg.carry_height is not None:
+            self._carry_over(pre, attach)
+        if not self._approach_for_line("preplace", place, pre, attach, place * back):
+            return False
+        if not self._line("preplace", _sp(_resolve(preplace_pose))):  # load-compensated; from the grasp as it is now
+            # the object shifted in the hand on the way, so far that the line cannot reach the new preplace pose from
+            # this configuration: choose one for the new place pose (once)
+            self.failed_stage = None
+            place = _sp(_resolve(place_pose))
+            if self._approach_for_line("preplace", place, _sp(_resolve(preplace_pose)), attach, place * back):
+                self._line("preplace", _sp(_resolve(preplace_pose)))
+            self.failed_stage = None  # a correction only: go on from where the arm is
+        self.keyframe_steps["preplace"] = self.steps
+        if not self._line("place", _sp(_resolve(place_pose)), slow=self.cfg.place_slow):
+            return False
+        self.keyframe_steps["place"] = self.steps
+        if not self.cfg.release:
+            self._hold()
+            return True
+        self.solver.hold_gripper(self.solver.OPEN, self.cfg.gripper_steps)
+        self._load_offset[:] = 0  # nothing held any more
+        tcp = self.base.agent.tcp.pose.sp
+        if not self._line("retreat", tcp * back, fixes=0):
+            self.failed_stage = None
+            if not self._line("retreat", sapien.Pose([0, 0, self.cfg.retreat_dist]) * tcp, fixes=0):
+                return False
+        self._hold()
+        return True
+
+    def _carry_over(self, pre: sapien.Pose, attach: bool):
+        """Straight up to cfg.carry_height, turn in place, level to above ``pre`` (see ExecConfig.carry_height).  A via
+        that cannot be planned is skipped: the preplace motion then starts from where the arm is."""
+        now = self.base.agent.tcp.pose.sp
+        z = max(self.cfg.carry_height, float(now.p[2]), float(pre.p[2]))
+        for via in (sapien.Pose([now.p[0], now.p[1], z], now.q), sapien.Pose([now.p[0], now.p[1], z], pre.q),
+                    sapien.Pose([pre.p[0], pre.p[1], z], pre.q)):
+            if not self._move("carry", via, collide=True, attach=attach):
+                self.failed_stage = None
 
     def _hold(self):
         """Stay still for cfg.hold_steps env steps (gripper as it is)."""

@@ -16,6 +16,22 @@ A new task subclasses :class:`ImagineTaskEnv` and implements (everything batched
 Optional: ``instruction_fields(i)``, ``_camera_configs()``, ``REQUIRE_RELEASE`` (NothingGrasped in success),
 ``PREPLACE_HEIGHT`` / ``object_preplace_pose()``, ``PLACE_CLEARANCE`` (release height above the goal),
 ``off_goal_offsets()`` (perturbations the tests expect to fail), ``_extra_metrics()``.
+
+Multi-cycle tasks (several pick-place cycles, e.g. StackThreeChairs-v1) declare ``CYCLES`` instead of ``KEYFRAMES``:
+one key-frame tuple per cycle. ``KEYFRAMES`` / ``keyframes(i)`` then hold the whole sequence, each
+:class:`Keyframe` carrying its ``cycle`` index and a unique ``key`` ("pick", "preplace", "place" in cycle 0,
+"pick_1", ... in cycle 1: the names of ``ExecResult.keyframe_steps``). The task implements
+``cycle_moved_object(k)`` and ``cycle_role_entities(k)`` and ``_cycle_success(k)`` ((B,) bool, the k-th pick-place
+done, released where REQUIRE_RELEASE). A current-cycle pointer ``self.cycle`` (0 after every reset; the same for all
+sub-envs) is advanced with ``set_cycle(k)`` by whoever executes the episode (the expert, the agents); everything
+per-key-frame follows it: ``moved_object``, ``role_entities()``, ``grasp_pose()``, ``object_goal_pose()``,
+``keyframe_tcp_poses()``, ``cycle_keyframes(k)``. ``evaluate()`` does not: it reports ``cycle1_success``,
+``cycle2_success``, ... and ``success`` (all cycles) from the scene alone. Single-cycle tasks are unchanged
+(``num_cycles == 1``, every key-frame has cycle 0 and key == kind).
+
+Articulated tasks (e.g. OpenMicrowave-v1, role "b" a link): ``set_moved_pose(pose)`` moves the joints to the pose
+(a link cannot be teleported), and ``PLACE_MOTION = "screw"`` tells the executors to reach the place key-frame along
+the screw (twist) from the grasp, which for a hinged link is the hinge arc; ``KEYFRAMES`` may leave out preplace.
 """
 
 from __future__ import annotations
@@ -68,6 +84,13 @@ class Keyframe:
     kind: Literal["pick", "preplace", "place"]
     roles: tuple[str, str]
     instruction: str
+    cycle: int = 0
+    """pick-place cycle the key-frame belongs to (0 for single-cycle tasks)"""
+
+    @property
+    def key(self) -> str:
+        """Unique name within the task's sequence: the kind in cycle 0, ``f"{kind}_{cycle}"`` after it."""
+        return self.kind if self.cycle == 0 else f"{self.kind}_{self.cycle}"
 
     def __post_init__(self):
         if self.kind not in KEYFRAME_KINDS:
@@ -221,13 +244,23 @@ class ImagineTaskEnv(BaseEnv):
 
     INSTRUCTIONS: tuple[str, ...] = ()
     KEYFRAMES: tuple[Keyframe, ...] = ()
+    CYCLES: tuple[tuple[Keyframe, ...], ...] = ()  # multi-cycle tasks: key-frames per cycle (KEYFRAMES is derived)
+    PLACE_MOTION: str = "transport"  # "transport" (lift, carry, preplace, place) or "screw" (along the twist: hinges)
     REQUIRE_RELEASE: bool = True  # NothingGrasped is part of success
     PREPLACE_HEIGHT: float = 0.10  # m, default preplace = goal raised along world z
     PLACE_CLEARANCE: float = 0.0  # m, the place key-frame holds the object this far above its goal (release drop)
     PREPLACED_TOL: float = 0.025  # m, progress key "preplaced": object within this of the preplace pose
     CAMERA_UIDS: tuple[str, ...] = ("front", "left_shoulder", "right_shoulder", "wrist")  # keep in step with _camera_configs
 
-    moved_object: Actor  # role "b": set in _load_task
+    moved_object: Actor  # role "b": set in _load_task (multi-cycle: by set_cycle)
+    cycle: int = 0  # current pick-place cycle (see the module docstring)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if cls.__dict__.get("CYCLES"):
+            cls.KEYFRAMES = tuple(
+                Keyframe(k.kind, k.roles, k.instruction, cycle=c) for c, kfs in enumerate(cls.CYCLES) for k in kfs
+            )
 
     def __init__(self, *args, robot_uids="panda", camera_size: int = 128, robot_init_qpos_noise: float = 0.02, **kwargs):
         if int(camera_size) <= 0:
@@ -275,12 +308,16 @@ class ImagineTaskEnv(BaseEnv):
         self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
         self._load_task(options)
+        if self.CYCLES:
+            self.set_cycle(0)
         if getattr(self, "moved_object", None) is None:
             raise NotImplementedError(f"{type(self).__name__}._load_task must set self.moved_object")
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         with torch.device(self.device):
             self.table_scene.initialize(env_idx)
+            if self.CYCLES:
+                self.set_cycle(0)
             self._initialize_task(env_idx, options)
             self._draw_instructions(env_idx)
 
@@ -301,8 +338,14 @@ class ImagineTaskEnv(BaseEnv):
         raise NotImplementedError
 
     def role_entities(self) -> dict[str, list[Entity]]:
-        """{"a": placement actors/links, "b": moved actors/links}."""
+        """{"a": placement actors/links, "b": moved actors/links} (multi-cycle: those of the current cycle)."""
+        if self.CYCLES:
+            return self.cycle_role_entities(self.cycle)
         raise NotImplementedError
+
+    def obstacle_entities(self) -> list[Entity]:
+        """Entities in neither role that motion planning must avoid (a pedestal, a stand); default none."""
+        return []
 
     def instruction_fields(self, i: int) -> dict:
         """Template fields of sub-env i (e.g. {"slot": "left"}); default none."""
@@ -311,7 +354,40 @@ class ImagineTaskEnv(BaseEnv):
     def keyframes(self, i: int = 0) -> list[Keyframe]:
         """The key-frame sequence of sub-env i with per-step instructions formatted."""
         f = self.instruction_fields(i)
-        return [Keyframe(k.kind, k.roles, k.instruction.format(**f)) for k in self.KEYFRAMES]
+        return [Keyframe(k.kind, k.roles, k.instruction.format(**f), k.cycle) for k in self.KEYFRAMES]
+
+    # ----------------------------------------------------------------------------------------------- cycles
+    @property
+    def num_cycles(self) -> int:
+        return max(1, len(self.CYCLES))
+
+    def set_cycle(self, k: int) -> None:
+        """Point the per-key-frame API (moved_object, roles, poses) at cycle k (all sub-envs)."""
+        if not 0 <= k < self.num_cycles:
+            raise ValueError(f"{type(self).__name__}: cycle {k} out of range 0..{self.num_cycles - 1}")
+        self.cycle = int(k)
+        if self.CYCLES:
+            self.moved_object = self.cycle_moved_object(self.cycle)
+
+    def cycle_keyframes(self, k: int, i: int = 0) -> list[Keyframe]:
+        """The key-frames of cycle k of sub-env i (instructions formatted)."""
+        return [kf for kf in self.keyframes(i) if kf.cycle == k]
+
+    def cycle_moved_object(self, k: int) -> Entity:
+        """Multi-cycle tasks: the entity moved in cycle k."""
+        raise NotImplementedError
+
+    def cycle_role_entities(self, k: int) -> dict[str, list[Entity]]:
+        """Multi-cycle tasks: ``{"a": placement, "b": moved}`` entities of cycle k."""
+        raise NotImplementedError
+
+    def _cycle_success(self, k: int) -> torch.Tensor:
+        """Multi-cycle tasks: (B,) bool, pick-place k is done (independent of the current-cycle pointer)."""
+        raise NotImplementedError
+
+    def set_moved_pose(self, pose: Pose) -> None:
+        """Teleport moved_object to ``pose`` (tests, resets). An articulated task moves its joints instead."""
+        self.moved_object.set_pose(pose)
 
     def grasp_pose(self) -> Pose:
         """Batched world TCP pose of the pick key-frame, from the current object pose."""
@@ -376,6 +452,11 @@ class ImagineTaskEnv(BaseEnv):
         preplaced = torch.linalg.norm(self.moved_object.pose.p - pre.p, dim=-1) <= self.PREPLACED_TOL
         success = in_goal & ~grasped if self.REQUIRE_RELEASE else in_goal
         out = dict(success=success, grasped=grasped, preplaced=preplaced, in_goal=in_goal)
+        if self.CYCLES:  # grasped / preplaced / in_goal follow the pointer; success is every cycle's
+            per = [self._cycle_success(k) for k in range(self.num_cycles)]
+            for k, v in enumerate(per):
+                out[f"cycle{k + 1}_success"] = v
+            out["success"] = torch.stack(per, 0).all(0)
         out.update(self._extra_metrics())
         return out
 

@@ -17,7 +17,8 @@ def _args(tmp_path, **kw):
     return R.Args(**base)
 
 
-@pytest.mark.parametrize("env_id", ["PhoneOnBase-v1", "StackWine-v1"])
+# the charger: the evaluation loop's agents run EXPERT_CONFIGS' straight-line insertion, as the expert does
+@pytest.mark.parametrize("env_id", ["PhoneOnBase-v1", "StackWine-v1", "PlugChargerInPowerSupply-v1"])
 def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     assert R.main(_args(tmp_path, env_id=env_id)) == 0
     data = json.loads((tmp_path / "out.json").read_text())

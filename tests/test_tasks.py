@@ -26,7 +26,11 @@ def env(request):
 
 
 def _state(base: ImagineTaskEnv):
-    return {a.name: a.pose.raw_pose.clone() for a in base.scene.actors.values()}, base.agent.robot.get_qpos().clone()
+    poses = {a.name: a.pose.raw_pose.clone() for a in base.scene.actors.values()}
+    for name, art in base.scene.articulations.items():  # articulated task objects (the robot's qpos is below)
+        if art is not base.agent.robot:
+            poses[name] = torch.cat([art.pose.raw_pose, art.get_qpos()], -1).clone()
+    return poses, base.agent.robot.get_qpos().clone()
 
 
 def test_make_and_seeded_reset_is_reproducible(env):
@@ -61,19 +65,35 @@ def _has_place(base) -> bool:
     return any(k.kind == "place" for k in base.KEYFRAMES)
 
 
+def _is_link(entity) -> bool:
+    from mani_skill.utils.structs import Link
+
+    return isinstance(entity, Link)
+
+
 def test_keyframes_and_roles_declared(env):
+    """Every cycle (one for most tasks) runs pick, preplace, place in that order (a subset of them); roles and
+    ground-truth poses exist for every cycle, and the key-frame keys are unique."""
     base = env.unwrapped
     env.reset(seed=SEED)
     kfs = base.keyframes(0)
-    kinds = [k.kind for k in kfs]
-    assert kinds and kinds == [k for k in ("pick", "preplace", "place") if k in kinds]
+    assert [k.cycle for k in kfs] == sorted(k.cycle for k in kfs)
+    assert {k.cycle for k in kfs} == set(range(base.num_cycles))
+    assert len({k.key for k in kfs}) == len(kfs)
     assert all(isinstance(k, Keyframe) and k.instruction and "{" not in k.instruction for k in kfs)
-    roles = base.role_entities()
-    needed = {r for k in kfs for r in k.roles if r != "gripper"}
-    assert "b" in roles and needed <= set(roles) and all(roles.values())
-    poses = base.keyframe_tcp_poses()
-    assert set(poses) == set(kinds)
-    assert all(p.raw_pose.shape == (1, 7) and torch.isfinite(p.raw_pose).all() for p in poses.values())
+    for c in range(base.num_cycles):
+        base.set_cycle(c)
+        ckfs = base.cycle_keyframes(c)
+        kinds = [k.kind for k in ckfs]
+        assert kinds and kinds == [k for k in ("pick", "preplace", "place") if k in kinds]
+        roles = base.role_entities()
+        needed = {r for k in ckfs for r in k.roles if r != "gripper"}
+        assert "b" in roles and needed <= set(roles) and all(roles.values())
+        poses = base.keyframe_tcp_poses()
+        assert set(poses) == set(kinds)
+        assert all(p.raw_pose.shape == (1, 7) and torch.isfinite(p.raw_pose).all() for p in poses.values())
+    env.reset(seed=SEED)
+    assert base.cycle == 0
 
 
 def test_role_clouds_nonempty_after_reset(env):
@@ -88,6 +108,8 @@ def test_empty_role_raises(env):
     base = env.unwrapped
     env.reset(seed=SEED)
     obj = base.moved_object
+    if _is_link(obj):
+        pytest.skip("role b is a link: it cannot be moved off its articulation")
     p = obj.pose.raw_pose.clone()
     p[:, :3] = torch.tensor([5.0, 5.0, -5.0])
     obj.set_pose(type(obj.pose).create(p))
@@ -106,9 +128,14 @@ def test_success_at_goal_pose_and_not_3cm_off(env):
     base = env.unwrapped
     if not _has_place(base):
         pytest.skip("pick-only task: success needs a grasp, not a pose")
+    if base.num_cycles > 1:
+        pytest.skip("multi-cycle: see test_multi_cycle_success_at_goal_and_not_3cm_off")
+    if _is_link(base.moved_object):
+        pytest.skip("articulated: success is a joint threshold (see test_open_microwave_threshold)")
     env.reset(seed=SEED)
-    goal = base.object_goal_pose()
-    obj = base.moved_object
+    # a task whose success is not a pose of the moved object (PourBall-v1: the poured ball) names the actor and pose
+    state = getattr(base, "success_goal_state", None)
+    obj, goal = state() if state is not None else (base.moved_object, base.object_goal_pose())
     obj.set_pose(goal)
     assert bool(base.evaluate()["success"][0]), "object at its goal pose is not a success"
     offsets = base.off_goal_offsets()
@@ -122,6 +149,58 @@ def test_success_at_goal_pose_and_not_3cm_off(env):
     env.reset(seed=SEED)
 
 
+def test_multi_cycle_success_at_goal_and_not_3cm_off(env):
+    """Multi-cycle tasks: the moved objects set to their goals in cycle order (a later goal may sit on an earlier
+    one) complete the cycles one by one (cycleK_success), success only with all; any one of them 3 cm off fails
+    its cycle and the task."""
+    base = env.unwrapped
+    if base.num_cycles == 1:
+        pytest.skip("single-cycle task")
+    env.reset(seed=SEED)
+    n = base.num_cycles
+    goals = []
+    for c in range(n):
+        base.set_cycle(c)
+        goals.append(base.object_goal_pose())
+        base.set_moved_pose(goals[-1])
+        info = base.evaluate()
+        assert [bool(info[f"cycle{j + 1}_success"][0]) for j in range(n)] == [j <= c for j in range(n)], info
+        assert bool(info["success"][0]) == (c == n - 1)
+    for c in range(n):
+        base.set_cycle(c)
+        offsets = base.off_goal_offsets()
+        assert offsets
+        for off in offsets:
+            assert np.isclose(np.linalg.norm(off), 0.03)
+            p = goals[c].raw_pose.clone()
+            p[:, :3] += torch.as_tensor(off, dtype=p.dtype)
+            base.set_moved_pose(type(goals[c]).create(p))
+            info = base.evaluate()
+            assert not bool(info["success"][0]) and not bool(info[f"cycle{c + 1}_success"][0]), (c, off)
+        base.set_moved_pose(goals[c])
+    env.reset(seed=SEED)
+
+
+def test_open_microwave_threshold():
+    """OpenMicrowave-v1: success at the goal pose (via set_moved_pose) and with the handle 3 cm of arc past the
+    60 deg line; not with it 3 cm short, nor closed."""
+    from ms_imagine.tasks import open_microwave as om
+
+    e = gym.make("OpenMicrowave-v1", obs_mode="none", control_mode="pd_joint_pos", camera_size=CAMERA_SIZE)
+    try:
+        base = e.unwrapped
+        e.reset(seed=SEED)
+        base.set_moved_pose(base.object_goal_pose())
+        assert np.isclose(float(base.door_angle()[0]), base.GOAL_ANGLE, atol=1e-4)
+        assert bool(base.evaluate()["success"][0])
+        d = 0.03 / float(np.hypot(om._HANDLE[0], om._HANDLE[1]))  # 3 cm of the handle's arc, in rad
+        for angle, want in ((base.SUCCESS_ANGLE + d, True), (base.SUCCESS_ANGLE - d, False), (0.0, False)):
+            base.set_door_angle(angle)
+            assert bool(base.evaluate()["success"][0]) == want, (angle, want)
+    finally:
+        e.close()
+
+
 def test_expert_solves_fixed_seed(env):
     from ms_imagine.experts import get_expert
 
@@ -129,5 +208,40 @@ def test_expert_solves_fixed_seed(env):
     res = get_expert(eid)(env, seed=0)
     assert res.failed_stage is None, res.message
     assert res.success, res.info
-    steps = [res.keyframe_steps[k.kind] for k in env.unwrapped.keyframes(0)]
+    steps = [res.keyframe_steps[k.key] for k in env.unwrapped.keyframes(0)]
     assert all(a < b for a, b in zip(steps, steps[1:])) and steps[-1] <= res.elapsed_steps
+
+
+def test_imagine_agent_runs_every_cycle_with_oracle_policy(env):
+    """Multi-cycle / screw-place tasks through ImagineAgent with a policy that answers the ground truth: the agent
+    re-observes at the start of each cycle, asks for each cycle's pick and place key-frames with that cycle's
+    language, and the episode succeeds."""
+    from types import SimpleNamespace
+
+    from ms_imagine.eval.agents import ImagineAgent
+    from ms_imagine.geometry import pose_to_matrix
+
+    base = env.unwrapped
+    if base.num_cycles == 1 and base.PLACE_MOTION == "transport":
+        pytest.skip("single-cycle transport task: covered by tests/test_eval.py")
+    asked = []
+
+    class Oracle:
+        def predict_pick(self, cloud_b, text, steps=None):
+            asked.append(("pick", text))
+            return SimpleNamespace(pose=pose_to_matrix(base.keyframe_tcp_poses()["pick"])[0].numpy())
+
+        def predict_place(self, pa, pb, text, tcp, stage, steps=None):
+            asked.append((stage, text))
+            return SimpleNamespace(pose=pose_to_matrix(base.keyframe_tcp_poses()[stage])[0].numpy())
+
+    agent = ImagineAgent(Oracle())
+    renders = []
+    clouds = agent._clouds
+    agent._clouds = lambda e: renders.append(base.cycle) or clouds(e)
+    env.reset(seed=0)
+    res = agent.run_episode(env)
+    assert res.exec.failed_stage is None, res.exec.message
+    assert res.exec.success, res.exec.info
+    assert renders == list(range(base.num_cycles))
+    assert asked == [(k.kind, k.instruction) for k in base.keyframes(0)]
