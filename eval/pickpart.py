@@ -237,11 +237,12 @@ def evaluate(policy, observations, args: Args, gripper_points: torch.Tensor, gri
             m = models[kind]
             g = torch.Generator().manual_seed(noise_seed)  # the same downsampling / noise stream for both rows
             vs = m.cfg.voxel_size
-            pa_c, ia, c_a = preprocess_cloud(pa, m.cfg.num_points, vs, rotation=R_a, generator=g)
-            pb_c, _, _ = preprocess_cloud(pb, m.cfg.num_points, vs, rotation=R_b, generator=g)
+            pa_c, ia, c_a, fr_a = preprocess_cloud(pa, m.cfg.num_points, vs, rotation=R_a, generator=g, with_frame=True)
+            pb_c, _, _, fr_b = preprocess_cloud(pb, m.cfg.num_points, vs, rotation=R_b, generator=g, with_frame=True)
             dev = policy.device
             kw = dict(a_hold=hold[ia][None].to(dev, torch.float32)) if kind == "pick" else {}
-            out = m.sample(pa_c[None].to(dev), pb_c[None].to(dev), [text], steps=args.steps, generator=g, **kw)
+            out = m.sample(pa_c[None].to(dev), pb_c[None].to(dev), [text], steps=args.steps, generator=g,
+                           frames=(fr_a[None].to(dev), fr_b[None].to(dev)) if m.cfg.dense_frames else None, **kw)
             out = out[0].double().cpu()
             n_a = pa_c.shape[0]
             fb = rigid_fit(pb_c[:, :3].double(), out[n_a:])

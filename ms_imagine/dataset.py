@@ -210,13 +210,24 @@ def merge_training_sets(inputs: Sequence[str | os.PathLike], out: str | os.PathL
 # Preprocessing shared by training and inference
 
 
+def dense_frame(xyz: torch.Tensor) -> torch.Tensor:
+    """(n, 3) centred points -> (3, 3) float32 PCA frame (ms_imagine.policy.frames.pca_frame) of all of them.
+
+    Computed on the whole voxelised cloud rather than on the few points the encoder sees, so that the frame does not
+    flip between random draws of those points."""
+    from ms_imagine.policy.frames import pca_frame  # lazy: the policy package imports this module
+
+    return pca_frame(xyz.double()[None])[1][0].float()
+
+
 def preprocess_cloud(points: torch.Tensor | np.ndarray, num_points: int, voxel_size: float = 0.004,
-                     rotation: torch.Tensor | None = None, generator: torch.Generator | None = None
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     rotation: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                     with_frame: bool = False):
     """Centre, optionally rotate, voxel-downsample and resample one cloud.
 
     points (n, C) with xyz first -> (cloud (num_points, C) float32: xyz centred (then rotated), other columns as
-    given; idx (num_points,) long: the rows of `points` used; centroid (3,) float64 of the input xyz).
+    given; idx (num_points,) long: the rows of `points` used; centroid (3,) float64 of the input xyz), plus, with
+    with_frame, the (3, 3) `dense_frame` of the voxelised cloud.
     """
     p = torch.as_tensor(np.asarray(points) if isinstance(points, np.ndarray) else points).double()
     if p.ndim != 2 or p.shape[1] < 3 or p.shape[0] == 0:
@@ -229,7 +240,10 @@ def preprocess_cloud(points: torch.Tensor | np.ndarray, num_points: int, voxel_s
     aug = torch.cat([xyz, p[:, 3:], idx], dim=1)
     if voxel_size and voxel_size > 0:
         aug = voxel_downsample(aug, voxel_size)
+    frame = dense_frame(aug[:, :3]) if with_frame else None
     aug = resample(aug, num_points, generator=generator)
+    if with_frame:
+        return aug[:, :-1].float(), aug[:, -1].long(), c, frame
     return aug[:, :-1].float(), aug[:, -1].long(), c
 
 
@@ -274,6 +288,21 @@ class ImagineDataset(Dataset):
         if not self.samples:
             raise TrainingSetError(
                 f"no {'/'.join(sample_kinds)} samples in {', '.join(map(str, self.paths))}")
+        self._voxel_rows: dict[tuple[int, str], torch.Tensor] = {}
+
+    def _rows(self, i: int, part: str) -> torch.Tensor:
+        """Rows of sample i's cloud `part` kept by the voxel downsampling, computed once: downsampling the unrotated
+        cloud (as at inference, where clouds arrive in the world frame) instead of every rotated copy halves the cost
+        of an item."""
+        key = (i, part)
+        if key not in self._voxel_rows:
+            cloud = torch.from_numpy(getattr(self.samples[i], part)[:, :3]).double()
+            rows = torch.arange(cloud.shape[0], dtype=torch.float64)[:, None]
+            aug = torch.cat([cloud, rows], 1)
+            if self.voxel_size and self.voxel_size > 0:
+                aug = voxel_downsample(aug, self.voxel_size)
+            self._voxel_rows[key] = aug[:, -1].long()
+        return self._voxel_rows[key]
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -286,15 +315,28 @@ class ImagineDataset(Dataset):
             rb = rots[1]
             if self.rotate_a:
                 ra = rots[0]
-        pa, ia, _ = preprocess_cloud(s.pa, self.num_points, self.voxel_size, ra)
-        pb, ib, _ = preprocess_cloud(s.pb, self.num_points, self.voxel_size, rb)
+        pa, ia, frame_a = self._draw(i, "pa", ra)
+        pb, ib, frame_b = self._draw(i, "pb", rb)
         n = s.pa.shape[0]
         pab = torch.from_numpy(s.pab).double()
         target = torch.cat([pab[:n][ia], pab[n:][ib]], dim=0)
         if self.kind == "place" and self.center_place_target:
             target = target - pab.mean(0)
         return {"pa": pa, "pb": pb, "target": target.float(), "text": conditioning_text(s.kind, s.instruction),
-                "kind": s.kind, "index": i, "rot_a": ra.float(), "rot_b": rb.float()}
+                "kind": s.kind, "index": i, "rot_a": ra.float(), "rot_b": rb.float(), "frame_a": frame_a,
+                "frame_b": frame_b}
+
+    def _draw(self, i: int, part: str, rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """As preprocess_cloud(cloud, num_points, voxel_size, rotation, with_frame=True), with the voxel rows cached:
+        (cloud (num_points, C) float32, rows, PCA frame (3, 3) float32 of the whole voxelised cloud)."""
+        cloud = torch.from_numpy(getattr(self.samples[i], part)).double()
+        voxel_rows = self._rows(i, part)
+        c = cloud[:, :3].mean(0)
+        rows = voxel_rows[resample(torch.arange(voxel_rows.shape[0])[:, None], self.num_points)[:, 0]]
+        p = cloud[rows]
+        xyz = (p[:, :3] - c) @ rotation.T
+        frame = dense_frame((cloud[voxel_rows, :3] - c) @ rotation.T)
+        return torch.cat([xyz, p[:, 3:]], 1).float(), rows, frame
 
     def gripper(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Pick sets: (pa (n, 6), pab[:n] (n, 3)) of the first sample: the canonical gripper cloud and its held

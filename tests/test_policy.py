@@ -149,6 +149,46 @@ def test_pca_frame_turns_with_the_cloud():
     assert torch.allclose(E2, R @ E, atol=1e-8) and torch.allclose(torch.linalg.det(E), torch.ones(1, dtype=E.dtype))
 
 
+def test_pca_frame_ignores_a_mirror_symmetric_axis():
+    """A box with a bump on +y and a step on +z is mirror-symmetric in x: its x third moment is ~0.  The frame's
+    signs are read on y and z and x follows from handedness, so random draws of its points rarely flip the frame;
+    reading the signs of the two largest axes (x and y) instead flips it in a large share of the draws."""
+    g = torch.Generator().manual_seed(0)
+    dense = torch.rand(20000, 3, generator=g, dtype=torch.float64) * torch.tensor([0.30, 0.12, 0.03], dtype=torch.float64)
+    dense = dense - dense.mean(0)
+    keep = ((dense[:, 1] < 0.02) | (dense[:, 2] < 0.0)) & ~((dense[:, 1] < -0.04) & (dense[:, 2] > 0.008))
+    cloud = dense[keep]
+    draws = [cloud[torch.randperm(len(cloud), generator=g)[:256]] for _ in range(30)]
+
+    def largest_two_axes_rule(x):  # signs of e1, e2 from their third moments, e3 = e1 x e2
+        d = x - x.mean(0)
+        vecs = torch.linalg.eigh(d.T @ d)[1].flip(-1)
+        e = vecs * torch.sign(((d @ vecs) ** 3).sum(0))
+        return torch.stack([e[:, 0], e[:, 1], torch.linalg.cross(e[:, 0], e[:, 1])], -1)
+
+    def flips(frames):
+        return sum(bool((torch.diagonal(frames[0].T @ E) < 0).any()) for E in frames[1:])
+
+    ours = flips([pca_frame(x[None])[1][0] for x in draws])
+    naive = flips([largest_two_axes_rule(x) for x in draws])
+    assert ours <= 2 and naive >= 6, f"flipped draws out of 29: ours {ours}, largest-two-axes rule {naive}"
+
+
+def test_dense_frames_turn_with_the_rotation(toy_place):
+    """The dataset's frames come from the whole voxelised cloud: for a rotated draw, the frame is the rotation times
+    the frame of the unrotated cloud, whatever points were drawn."""
+    from ms_imagine.dataset import dense_frame
+
+    ds = ImagineDataset(toy_place, "place", 32)
+    item = ds[0]
+    s = ds.samples[0]
+    for part, rot, frame in (("pb", item["rot_b"], item["frame_b"]), ("pa", item["rot_a"], item["frame_a"])):
+        cloud = torch.from_numpy(getattr(s, part)[:, :3]).double()
+        rows = ds._rows(0, part)
+        E0 = dense_frame(cloud[rows] - cloud.mean(0))
+        assert torch.allclose(frame, rot @ E0, atol=1e-4), part
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # language
 

@@ -86,7 +86,8 @@ def step_time(config: str, kind: str, data: Path, steps: int = 20, warmup: int =
         t0 = time.perf_counter()
         b = collate([ds[(i * cfg.batch_size + j) % len(ds)] for j in range(cfg.batch_size)])
         t1 = time.perf_counter()
-        loss = model(b["pa"].to(device), b["pb"].to(device), b["target"].to(device), b["text"])
+        loss = model(b["pa"].to(device), b["pb"].to(device), b["target"].to(device), b["text"],
+                     frames=(b["frame_a"].to(device), b["frame_b"].to(device)) if cfg.dense_frames else None)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -45,6 +45,10 @@ class ImagineConfig:
     """Input frame of the encoders: "none" (raw centred xyz; rotation invariance only from SO(3) augmentation, as in
     the paper) or "pca" (xyz in the cloud's PCA frame with third-moment sign disambiguation: rotation invariant by
     construction, which makes the paper's Propositions exact)."""
+    dense_frames: bool = False
+    """With encoder_frame "pca": compute each cloud's frame from the whole voxelised cloud (preprocessing passes it
+    to the model) instead of from the num_points the encoder sees, whose random draws flip a near-symmetric cloud's
+    frame often (measured on the StackWine / PhoneOnBase demos: 13-79% of draws)."""
     encoder_channels: tuple[int, ...] = (64, 128, 256)
     """Widths of the encoder's point / PVConv blocks."""
     encoder_resolutions: tuple[int, ...] = (32, 16, 16)
@@ -220,6 +224,7 @@ PAPER = ImagineConfig(
 CPU = ImagineConfig(
     name="cpu",
     num_points=256,
+    dense_frames=True,
     encoder="pointnet",
     encoder_frame="pca",
     encoder_channels=(64, 128),

@@ -61,15 +61,21 @@ class PointEncoder(nn.Module):
         # function of its canonical coordinates, which this makes easy to express precisely
         self.skip = nn.Linear(in_ch, cfg.feat_dim)
 
-    def canonical_xyz(self, xyz: torch.Tensor) -> torch.Tensor:
+    def canonical_xyz(self, xyz: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+        """frame (B, 3, 3): a PCA frame computed by the caller on the whole cloud, which is centred already (see
+        ImagineConfig.dense_frames); None: the frame of these points."""
         if self.frame == "pca":
+            if frame is not None:
+                return xyz @ frame.to(xyz)
             return to_canonical(xyz)
         return xyz - xyz.mean(dim=1, keepdim=True)
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
+    def forward(self, points: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
         if points.ndim != 3 or points.shape[-1] < 3:
             raise ValueError(f"encoder input must be (B, N, 3 or 6); got {tuple(points.shape)}")
-        xyz = self.canonical_xyz(points[..., :3])
+        if frame is not None and frame.shape != (points.shape[0], 3, 3):
+            raise ValueError(f"frame must be (B, 3, 3) = {(points.shape[0], 3, 3)}; got {tuple(frame.shape)}")
+        xyz = self.canonical_xyz(points[..., :3], frame)
         if self.use_color:
             if points.shape[-1] < 6:
                 raise ValueError(f"this encoder uses colour: input must be (B, N, 6); got {tuple(points.shape)}")

@@ -1,12 +1,12 @@
 """Canonical PCA frames: the rotation-invariant input of the cpu config's encoders.
 
 For a cloud X (N, 3) with centroid c and covariance eigenvectors e1, e2, e3 (eigenvalues descending), the frame
-E = [s1 e1, s2 e2, (s1 e1) x (s2 e2)] with s_i = sign(sum_k ((x_k - c) . e_i)^3) (the third moment along the axis)
-is a proper rotation (det +1) that turns with the cloud: E(g X) = g E(X) for every rotation g, so the canonical
-coordinates (X - c) E are unchanged by rotating and translating the input.  It is well defined while the three
-eigenvalues are distinct and the first two third moments are not ~0; near such degeneracies (bodies of revolution,
-point-symmetric shapes, very partial views) the frame can flip between samples, which is why this is an option,
-not the paper's recipe.
+E = [s1 e1, s2 e2, s3 e3] with s_i = sign(sum_k ((x_k - c) . e_i)^3) (the third moment along the axis) read on
+the two most skewed axes, and the third sign chosen so that det E = +1.  E turns with the cloud: E(g X) = g E(X)
+for every rotation g, so the canonical coordinates (X - c) E are unchanged by rotating and translating the input.
+It is well defined while the three eigenvalues are distinct and at most one axis is mirror-symmetric; near such
+degeneracies (bodies of revolution, shapes with a 180 deg symmetry, very partial views) the frame can flip between
+samples, which is why this is an option, not the paper's recipe.
 """
 
 from __future__ import annotations
@@ -34,10 +34,18 @@ def pca_frame(xyz: torch.Tensor, weights: torch.Tensor | None = None) -> tuple[t
     vecs = vecs.flip(-1)  # descending: e1 has the largest variance
     proj = d @ vecs  # (B, N, 3)
     third = (w.unsqueeze(-1) * proj**3).sum(-2)  # (B, 3)
+    # The two axes along which the cloud is most skewed (third moment / std^3) fix their signs; the remaining axis
+    # follows from handedness.  A mirror-symmetric axis (third moment ~0) is then never the one whose sign is read
+    # off noise, unless two of the three are (a shape with a true 180 deg symmetry).
+    std = (w.unsqueeze(-1) * proj**2).sum(-2).clamp_min(1e-18).sqrt()
+    skew = (third / std**3).abs()
     sign = torch.where(third >= 0, 1.0, -1.0).to(x.dtype)
-    e1 = vecs[..., 0] * sign[..., 0:1]
-    e2 = vecs[..., 1] * sign[..., 1:2]
-    e3 = torch.linalg.cross(e1, e2)
+    axes = vecs * sign.unsqueeze(-2)  # (B, 3, 3), columns: signed e1 e2 e3
+    weakest = skew.argmin(-1)  # (B,)
+    e = [axes[..., k] for k in range(3)]
+    derived = [torch.linalg.cross(e[1], e[2]), torch.linalg.cross(e[2], e[0]), torch.linalg.cross(e[0], e[1])]
+    pick = lambda k: torch.where((weakest == k).unsqueeze(-1), derived[k], e[k])  # noqa: E731
+    e1, e2, e3 = pick(0), pick(1), pick(2)
     frame = torch.stack([e1, e2, e3], dim=-1)
     return c.to(xyz.dtype), frame.to(xyz.dtype)
 

@@ -43,11 +43,20 @@ class ImaginationModel(nn.Module):
         self.generator = make_generator(cfg)
 
     # --- conditioning (once per generation) ------------------------------------------------------------------
-    def condition(self, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str]) -> dict:
-        """pa (B, n_a, 6), pb (B, n_b, 6) centred clouds, texts (B,) -> the generator's per-generation context."""
+    def condition(self, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str], frames=None) -> dict:
+        """pa (B, n_a, 6), pb (B, n_b, 6) centred clouds, texts (B,) -> the generator's per-generation context.
+
+        frames: (frame_a, frame_b), each (B, 3, 3), the clouds' PCA frames from preprocessing (the config's
+        dense_frames, with pca encoders: the Policy and the Dataset pass them); None: each encoder takes the frame of
+        the points it is given.  Ignored by encoders without a PCA frame."""
         if pa.shape[0] != pb.shape[0] or len(texts) != pa.shape[0]:
             raise ValueError(f"batch sizes differ: pa {pa.shape[0]}, pb {pb.shape[0]}, texts {len(texts)}")
-        feats = torch.cat([self.phi_a(pa), self.phi_b(pb)], dim=1)
+        fa = fb = None
+        if frames is not None and self.cfg.encoder_frame == "pca":
+            fa, fb = frames
+            if self.phi_a.frame != "pca":
+                fa = None
+        feats = torch.cat([self.phi_a(pa, fa), self.phi_b(pb, fb)], dim=1)
         lang = self.language(list(texts))
         return self.generator.prepare(feats, lang, pa.shape[1])
 
@@ -56,12 +65,12 @@ class ImaginationModel(nn.Module):
 
     # --- training --------------------------------------------------------------------------------------------
     def forward(self, pa: torch.Tensor, pb: torch.Tensor, target: torch.Tensor, texts: Sequence[str],
-                x0: torch.Tensor | None = None, t: torch.Tensor | None = None) -> torch.Tensor:
+                x0: torch.Tensor | None = None, t: torch.Tensor | None = None, frames=None) -> torch.Tensor:
         """The rectified-flow loss (a scalar).  target (B, n_a + n_b, 3) = P_ab, unrotated."""
         B, n_a = pa.shape[0], pa.shape[1]
         if target.shape != (B, n_a + pb.shape[1], 3):
             raise ValueError(f"target must be (B, n_a + n_b, 3) = {(B, n_a + pb.shape[1], 3)}; got {tuple(target.shape)}")
-        ctx = self.condition(pa, pb, texts)
+        ctx = self.condition(pa, pb, texts, frames)
         if x0 is None:
             x0 = torch.randn_like(target) * self.cfg.noise_std
         if self.kind == "pick":
@@ -79,18 +88,18 @@ class ImaginationModel(nn.Module):
     @torch.no_grad()
     def sample(self, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str], steps: int | None = None,
                a_hold: torch.Tensor | None = None, generator: torch.Generator | None = None,
-               x0: torch.Tensor | None = None, return_trajectory: bool = False):
+               x0: torch.Tensor | None = None, return_trajectory: bool = False, frames=None):
         """Generate P_ab_hat (B, n_a + n_b, 3) with `steps` Euler steps (default cfg.sample_steps).
 
         Pick mode needs a_hold (B, n_a, 3): the gripper's canonical positions, held fixed.  With return_trajectory
-        the states X_0 .. X_1 come back too, as a list of (B, n_a + n_b, 3).  x0 (B, n_a + n_b, 3) replaces the
+        the states X_0 .. X_1 come back too, as a list of (B, n_a + n_b, 3).  frames: as in `condition`.  x0 (B, n_a + n_b, 3) replaces the
         random start N(0, noise_std^2) (drawn on the CPU from `generator`, so it is reproducible on any device).
         """
         steps = self.cfg.sample_steps if steps is None else int(steps)
         if steps < 1:
             raise ValueError(f"steps={steps}: must be >= 1")
         B, n_a, n_b = pa.shape[0], pa.shape[1], pb.shape[1]
-        ctx = self.condition(pa, pb, texts)
+        ctx = self.condition(pa, pb, texts, frames)
         if x0 is None:
             x0 = torch.randn(B, n_a + n_b, 3, generator=generator, device="cpu") * self.cfg.noise_std
         x = x0.to(pa.device, pa.dtype)

@@ -127,73 +127,109 @@ class Policy:
         return list(((self.info.get(kind) or {}).get("data_summary") or {}).get("texts", []))
 
     # --- helpers -------------------------------------------------------------------------------------------------
-    def _prep(self, model: ImaginationModel, cloud: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _prep(self, model: ImaginationModel, cloud: torch.Tensor):
         vs = model.cfg.voxel_size if self.voxel_size is None else self.voxel_size
-        return preprocess_cloud(cloud, model.cfg.num_points, vs, generator=self.generator)
+        return preprocess_cloud(cloud, model.cfg.num_points, vs, generator=self.generator, with_frame=True)
 
-    def _sample(self, model, pa_c, pb_c, text, steps, a_hold=None):
+    def _sample(self, model, pa_c, pb_c, text, steps, a_hold=None, frames=None):
+        """pa_c (K, n_a, 6), pb_c (K, n_b, 6) -> generated (K, n_a + n_b, 3) float64, steps: one batched generation."""
         steps = steps or self.steps or model.cfg.sample_steps
         dev = self.device
-        gen = model.sample(pa_c[None].to(dev), pb_c[None].to(dev), [text], steps=steps,
-                           a_hold=None if a_hold is None else a_hold[None].to(dev, torch.float32),
-                           generator=self.generator)
-        return gen[0].double().cpu(), steps
+        gen = model.sample(pa_c.to(dev), pb_c.to(dev), [text] * pa_c.shape[0], steps=steps,
+                           a_hold=None if a_hold is None else a_hold.to(dev, torch.float32),
+                           generator=self.generator, frames=tuple(f.to(dev) for f in frames) if frames else None)
+        return gen.double().cpu(), steps
+
+    def _draws(self, model, cloud: torch.Tensor, k: int):
+        """k independent preprocessings (resampling draws) of one cloud: (K, N, C), (K, N) rows, centroid,
+        (K, 3, 3) frames."""
+        drawn = [self._prep(model, cloud) for _ in range(k)]
+        return (torch.stack([d[0] for d in drawn]), torch.stack([d[1] for d in drawn]), drawn[0][2],
+                torch.stack([d[3] for d in drawn]))
+
+    @staticmethod
+    def _ranked(ims: list[Imagination]) -> Imagination:
+        """The most rigid imagination (smallest Kabsch residual), with the others, best first, in
+        extra["alternatives"]: a generation whose parts are not rigid copies of the inputs is the least trustworthy."""
+        order = sorted(ims, key=lambda im: im.fit_rmse_a + im.fit_rmse_b)
+        best = order[0]
+        best.extra["alternatives"] = order[1:]
+        return best
 
     # --- the two calls -------------------------------------------------------------------------------------------
-    def predict_pick(self, P_b, instruction: str, *, steps: int | None = None, stage: str = "pick") -> Imagination:
-        """Grasp pose (world TCP, (4, 4)) for object cloud P_b (n, 6), and the imagined cloud."""
+    def predict_pick(self, P_b, instruction: str, *, steps: int | None = None, stage: str = "pick",
+                     candidates: int = 1) -> Imagination:
+        """Grasp pose (world TCP, (4, 4)) for object cloud P_b (n, 6), and the imagined cloud.
+
+        candidates > 1 generates that many in one batch (independent point draws and noise) and returns the most
+        rigid one, with the rest, best first, in extra["alternatives"] (e.g. for an agent to try when a grasp cannot
+        be reached)."""
         if self.pick_model is None:
             raise RuntimeError("this Policy has no pick model")
+        if candidates < 1:
+            raise ValueError(f"candidates={candidates}: must be >= 1")
         t0 = time.perf_counter()
         m = self.pick_model
         pb = _cloud(P_b, "P_b")
         g_points = torch.as_tensor(self.gripper["points"]).double()
         g_hold = torch.as_tensor(self.gripper["hold"]).double()
-        pa_c, ia, _ = self._prep(m, g_points)
-        pb_c, _, c_b = self._prep(m, pb)
+        pa_c, ia, _, fr_a = self._draws(m, g_points, candidates)
+        pb_c, _, c_b, fr_b = self._draws(m, pb, candidates)
         text = conditioning_text(stage, instruction)
-        gen, steps = self._sample(m, pa_c, pb_c, text, steps, a_hold=g_hold[ia])
-        n_a = pa_c.shape[0]
-        fa = rigid_fit(pa_c[:, :3].double(), gen[:n_a])  # the held gripper: only for the record
-        fb = rigid_fit(pb_c[:, :3].double(), gen[n_a:])
-        grasp_frame = pick_pose_world(fb.T, c_b)  # canonical gripper frame in the world
-        pose = grasp_frame @ self.tcp_in_gripper
-        world = transform_points(grasp_frame, gen)
-        pa_w = torch.cat([transform_points(grasp_frame, g_hold[ia]), pa_c[:, 3:].double()], 1)
-        pb_w = torch.cat([pb_c[:, :3].double() + c_b, pb_c[:, 3:].double()], 1)
-        return Imagination("pick", pose.numpy(), np.eye(4), gen.numpy(), world.numpy(), pa_w.numpy(), pb_w.numpy(),
-                           fa.T.numpy(), fb.T.numpy(), float(fa.rmse), float(fb.rmse), steps, text,
-                           time.perf_counter() - t0)
+        hold = torch.stack([g_hold[r] for r in ia])
+        gen, steps = self._sample(m, pa_c, pb_c, text, steps, a_hold=hold,
+                                  frames=(fr_a, fr_b) if m.cfg.dense_frames else None)
+        n_a = pa_c.shape[1]
+        fa = rigid_fit(pa_c[..., :3].double(), gen[:, :n_a])  # the held gripper: only for the record
+        fb = rigid_fit(pb_c[..., :3].double(), gen[:, n_a:])
+        seconds = time.perf_counter() - t0
+        ims = []
+        for k in range(candidates):
+            grasp_frame = pick_pose_world(fb.T[k], c_b)  # canonical gripper frame in the world
+            pose = grasp_frame @ self.tcp_in_gripper
+            world = transform_points(grasp_frame, gen[k])
+            pa_w = torch.cat([transform_points(grasp_frame, hold[k]), pa_c[k, :, 3:].double()], 1)
+            pb_w = torch.cat([pb_c[k, :, :3].double() + c_b, pb_c[k, :, 3:].double()], 1)
+            ims.append(Imagination("pick", pose.numpy(), np.eye(4), gen[k].numpy(), world.numpy(), pa_w.numpy(),
+                                   pb_w.numpy(), fa.T[k].numpy(), fb.T[k].numpy(), float(fa.rmse[k]),
+                                   float(fb.rmse[k]), steps, text, seconds))
+        return self._ranked(ims)
 
     def predict_place(self, P_a, P_b, instruction: str, current_tcp_pose, *, stage: str = "place",
-                      steps: int | None = None) -> Imagination:
+                      steps: int | None = None, candidates: int = 1) -> Imagination:
         """TCP pose (world, (4, 4)) that moves the held object P_b to its goal relative to the placement P_a
         (stage "place" or "preplace"), and the imagined cloud.  current_tcp_pose: (4, 4) world TCP pose now, with
-        the object held rigidly."""
+        the object held rigidly.  candidates: as in predict_pick."""
         if self.place_model is None:
             raise RuntimeError("this Policy has no place model")
         if stage not in ("place", "preplace"):
             raise ValueError(f"stage={stage!r}: must be 'place' or 'preplace'")
+        if candidates < 1:
+            raise ValueError(f"candidates={candidates}: must be >= 1")
         t0 = time.perf_counter()
         m = self.place_model
         pa, pb = _cloud(P_a, "P_a"), _cloud(P_b, "P_b")
         tcp = torch.as_tensor(np.asarray(current_tcp_pose), dtype=torch.float64)
         if tcp.shape != (4, 4):
             raise ValueError(f"current_tcp_pose must be (4, 4); got {tuple(tcp.shape)}")
-        pa_c, _, c_a = self._prep(m, pa)
-        pb_c, _, c_b = self._prep(m, pb)
+        pa_c, _, c_a, fr_a = self._draws(m, pa, candidates)
+        pb_c, _, c_b, fr_b = self._draws(m, pb, candidates)
         text = conditioning_text(stage, instruction)
-        gen, steps = self._sample(m, pa_c, pb_c, text, steps)
-        n_a = pa_c.shape[0]
-        fa = rigid_fit(pa_c[:, :3].double(), gen[:n_a])
-        fb = rigid_fit(pb_c[:, :3].double(), gen[n_a:])
-        T_a, T_b = fa.T, fb.T
-        motion = place_motion_world(T_a, T_b, c_a, c_b)
-        pose = place_tcp_world(motion, tcp)
-        to_world = translation(c_a) @ invert_transform(T_a)  # target frame -> world, through the placement
-        world = transform_points(to_world, gen)
-        pa_w = torch.cat([pa_c[:, :3].double() + c_a, pa_c[:, 3:].double()], 1)
-        pb_w = torch.cat([pb_c[:, :3].double() + c_b, pb_c[:, 3:].double()], 1)
-        return Imagination(stage, pose.numpy(), motion.numpy(), gen.numpy(), world.numpy(), pa_w.numpy(),
-                           pb_w.numpy(), T_a.numpy(), T_b.numpy(), float(fa.rmse), float(fb.rmse), steps, text,
-                           time.perf_counter() - t0)
+        gen, steps = self._sample(m, pa_c, pb_c, text, steps, frames=(fr_a, fr_b) if m.cfg.dense_frames else None)
+        n_a = pa_c.shape[1]
+        fa = rigid_fit(pa_c[..., :3].double(), gen[:, :n_a])
+        fb = rigid_fit(pb_c[..., :3].double(), gen[:, n_a:])
+        seconds = time.perf_counter() - t0
+        ims = []
+        for k in range(candidates):
+            T_a, T_b = fa.T[k], fb.T[k]
+            motion = place_motion_world(T_a, T_b, c_a, c_b)
+            pose = place_tcp_world(motion, tcp)
+            to_world = translation(c_a) @ invert_transform(T_a)  # target frame -> world, through the placement
+            world = transform_points(to_world, gen[k])
+            pa_w = torch.cat([pa_c[k, :, :3].double() + c_a, pa_c[k, :, 3:].double()], 1)
+            pb_w = torch.cat([pb_c[k, :, :3].double() + c_b, pb_c[k, :, 3:].double()], 1)
+            ims.append(Imagination(stage, pose.numpy(), motion.numpy(), gen[k].numpy(), world.numpy(), pa_w.numpy(),
+                                   pb_w.numpy(), T_a.numpy(), T_b.numpy(), float(fa.rmse[k]), float(fb.rmse[k]), steps,
+                                   text, seconds))
+        return self._ranked(ims)

@@ -95,7 +95,8 @@ def lr_at(cfg: ImagineConfig, step: int, total: int, base_lr: float) -> float:
 
 
 def collate(items: list[dict]) -> dict:
-    out = {k: torch.stack([it[k] for it in items]) for k in ("pa", "pb", "target", "rot_a", "rot_b")}
+    out = {k: torch.stack([it[k] for it in items]) for k in ("pa", "pb", "target", "rot_a", "rot_b", "frame_a",
+                                                               "frame_b")}
     out["text"] = [it["text"] for it in items]
     out["kind"] = [it["kind"] for it in items]
     out["index"] = torch.tensor([it["index"] for it in items])
@@ -226,7 +227,8 @@ def main(args: Args) -> dict:
         lr = lr_at(cfg, step, args.steps, cfg.lr)
         for group in opt.param_groups:
             group["lr"] = lr
-        loss = train_model(batch["pa"].to(device), batch["pb"].to(device), batch["target"].to(device), batch["text"])
+        loss = train_model(batch["pa"].to(device), batch["pb"].to(device), batch["target"].to(device), batch["text"],
+                           frames=(batch["frame_a"].to(device), batch["frame_b"].to(device)) if cfg.dense_frames else None)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
