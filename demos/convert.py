@@ -3,15 +3,19 @@
     ms-imagine demos convert --traj-path A/trajectory.h5 [--traj-path B/trajectory.h5 ...] -o train.h5 \
         [--voxel-size 0.004] [--num-points 2048] [--cameras front wrist ...] [--camera-size 128]
 
-For every episode it restores the recorded env state of the first frame, renders the task's cameras once (that is
-the only frame the samples need), segments the roles, and writes one sample per recorded key-frame:
+For every episode and pick-place cycle it restores the recorded env state at the cycle's start (the first frame for
+cycle 0; the json's `cycle_steps[k]` for a multi-cycle task's cycle k), points the task at the cycle
+(`set_cycle(k)`: its roles and moved object), renders the task's cameras once (the decision point: the only frame
+the cycle's samples need), segments the roles, and writes one sample per recorded key-frame of the cycle, with the
+key-frame's (cycle's) instruction:
 
-- pick:     P_a = the canonical gripper cloud (ms_imagine.gripper, TCP frame), P_b = the object at the first frame;
+- pick:     P_a = the canonical gripper cloud (ms_imagine.gripper, TCP frame), P_b = the object at the cycle start;
             T_a = I, T_b = TCP_k^-1 . O_k . O_0^-1 (the object as held by the gripper in its canonical frame).
-- preplace / place: P_a = the placement, P_b = the object, both at the first frame;
+- preplace / place: P_a = the placement, P_b = the object, both at the cycle start;
             T_a = A_0^-1 (the placement canonicalised with its ground-truth pose), T_b = T_a . O_k . O_0^-1.
 
-Here O_s is the object's recorded pose at step s, A_0 the placement's and TCP_k the gripper's at key-frame step k.
+Here O_s is the object's recorded pose at step s (an actor's, or a link's such as a door's: read from the restored
+state, never set), A_0 the placement's and TCP_k the gripper's at key-frame step k; "0" is the cycle's start.
 P_a and P_b are stored as captured (before downsampling); --voxel-size and --num-points are stored as file attrs
 for the Dataset. Several files (tasks) merge into one multi-task file. The output is written atomically.
 
@@ -68,6 +72,8 @@ class _Episode:
     seed: int
     reset_kwargs: dict
     keyframes: list = field(default_factory=list)
+    cycle_steps: list = field(default_factory=lambda: [0])
+    """step at which cycle k begins (recorded by `demos generate`; [0] where the json predates it)"""
 
 
 def _load_trajectory(h5_path: Path):
@@ -104,9 +110,22 @@ def _load_trajectory(h5_path: Path):
         for kf in ep["keyframes"]:
             if not 0 <= kf["step"] < n_states:
                 h5.close()
-                raise DemoError(f"{where}: key-frame {kf['kind']} at step {kf['step']} is outside its {n_states} states")
+                raise DemoError(f"{where}: key-frame {kf.get('key', kf['kind'])} at step {kf['step']} is outside "
+                                f"its {n_states} states")
+        cycle_steps = [int(s) for s in ep.get("cycle_steps") or [0]]
+        cycles = sorted({int(kf.get("cycle", 0)) for kf in ep["keyframes"]})
+        if cycles[-1] >= len(cycle_steps):
+            h5.close()
+            raise DemoError(f"{where}: key-frames of cycle {cycles[-1]} but no start step for it (cycle_steps "
+                            f"{cycle_steps}; regenerate with `ms-imagine demos generate`)")
+        for c in cycles:
+            first_kf = min(kf["step"] for kf in ep["keyframes"] if int(kf.get("cycle", 0)) == c)
+            if not 0 <= cycle_steps[c] <= first_kf:
+                h5.close()
+                raise DemoError(f"{where}: cycle {c} starts at step {cycle_steps[c]}, after its first key-frame "
+                                f"(step {first_kf})")
         episodes.append(_Episode(ep["episode_id"], ep.get("episode_seed", ep.get("reset_kwargs", {}).get("seed")),
-                                 ep.get("reset_kwargs", {}) or {}, ep["keyframes"]))
+                                 ep.get("reset_kwargs", {}) or {}, ep["keyframes"], cycle_steps))
     if not episodes:
         h5.close()
         raise DemoError(f"{js_path}: no episodes")
@@ -114,14 +133,24 @@ def _load_trajectory(h5_path: Path):
 
 
 def _actor_state_error(state: dict, recorded: dict) -> float:
-    """Max position difference (m) over the actors of two state dicts."""
+    """Max position difference (m) over the actors and articulation roots of two state dicts (and, for
+    articulations, the max joint difference (rad / m): a hinged door's angle)."""
     worst = 0.0
-    for name, rec in recorded.get("actors", {}).items():
-        cur = state["actors"].get(name)
-        if cur is None:
-            return float("inf")
-        cur = cur.cpu().numpy() if hasattr(cur, "cpu") else np.asarray(cur)
-        worst = max(worst, float(np.abs(np.asarray(cur).reshape(-1)[:3] - np.asarray(rec).reshape(-1)[:3]).max()))
+    for group in ("actors", "articulations"):
+        for name, rec in recorded.get(group, {}).items():
+            cur = state.get(group, {}).get(name)
+            if cur is None:
+                return float("inf")
+            cur = np.asarray(cur.cpu().numpy() if hasattr(cur, "cpu") else cur).reshape(-1)
+            rec = np.asarray(rec).reshape(-1)
+            if cur.shape != rec.shape:
+                return float("inf")
+            idx = slice(0, 3)
+            worst = max(worst, float(np.abs(cur[idx] - rec[idx]).max()))
+            if group == "articulations":  # [root pose 7, root vel 6, qpos n, qvel n]
+                n = (len(rec) - 13) // 2
+                if n > 0:
+                    worst = max(worst, float(np.abs(cur[13:13 + n] - rec[13:13 + n]).max()))
     return worst
 
 
@@ -142,8 +171,14 @@ def _make_env(env_id: str, meta: dict, camera_size: int):
     return gym.make(env_id, obs_mode="rgb+depth+segmentation", render_mode=None, **kwargs)
 
 
+def _matrix(pose) -> np.ndarray:
+    """4x4 float64 of sub-env 0 of a batched Pose (an Actor's or a Link's)."""
+    return pose_to_matrix(pose)[0].cpu().numpy().astype(np.float64)
+
+
 def episode_samples(env, h5_group, ep: _Episode, where: str, cameras=None) -> list[dict]:
-    """Samples (dicts for ms_imagine.dataset.write_training_set) of one episode."""
+    """Samples (dicts for ms_imagine.dataset.write_training_set) of one episode: per cycle, one render at the
+    cycle's start and one sample per key-frame of the cycle."""
     from mani_skill.trajectory.utils import index_dict
 
     from ms_imagine.gripper import gripper_cloud
@@ -152,38 +187,48 @@ def episode_samples(env, h5_group, ep: _Episode, where: str, cameras=None) -> li
     base = env.unwrapped
     env.reset(seed=ep.seed, options=ep.reset_kwargs.get("options") or {})
     states = h5_group["env_states"]
-    first = index_dict(states, 0)
-    err = _actor_state_error(base.get_state_dict(), first)
+    err = _actor_state_error(base.get_state_dict(), index_dict(states, 0))
     if err > DIVERGENCE_TOL:
         raise DemoError(f"{where}: the reset state diverges from the recording by {err * 1000:.1f} mm "
                         f"(task changed since recording, or wrong seed)")
-    base.set_state_dict(first)
-    try:
-        clouds = segment_roles_rgbd(base.get_obs(), env, 0, cameras=cameras)
-    except EmptySegmentationError as e:
-        raise DemoError(f"{where}: {e}") from e
-    obj = base.moved_object
-    O0 = pose_to_matrix(obj.pose)[0].numpy().astype(np.float64)
-    A0 = pose_to_matrix(placement_pose(base))[0].numpy().astype(np.float64)
     gripper = gripper_cloud()
+    cycles = sorted({int(kf.get("cycle", 0)) for kf in ep.keyframes})
+    if cycles[-1] >= base.num_cycles:
+        raise DemoError(f"{where}: key-frames of cycle {cycles[-1]} but {base.spec.id} has {base.num_cycles}")
     out = []
-    for i, kf in enumerate(ep.keyframes):
-        base.set_state_dict(index_dict(states, kf["step"]))
-        Ok = pose_to_matrix(obj.pose)[0].numpy().astype(np.float64)
-        tcp = pose_to_matrix(base.agent.tcp.pose)[0].numpy().astype(np.float64)
-        recorded_tcp = np.asarray(kf["tcp_pose"][:3])
-        if np.abs(tcp[:3, 3] - recorded_tcp).max() > DIVERGENCE_TOL:
-            raise DemoError(f"{where}: key-frame {kf['kind']} TCP restored {tcp[:3, 3]} but recorded {recorded_tcp}")
-        if kf["kind"] == "pick":
-            pa, Ta = gripper, np.eye(4)
-            Tb = invert_transform(tcp) @ Ok @ invert_transform(O0)
-        else:
-            pa, Ta = clouds["a"], invert_transform(A0)
-            Tb = Ta @ Ok @ invert_transform(O0)
-        pb = clouds["b"]
-        pab = np.concatenate([pa[:, :3] @ Ta[:3, :3].T + Ta[:3, 3], pb[:, :3] @ Tb[:3, :3].T + Tb[:3, 3]])
-        out.append(dict(pa=pa, pb=pb, Ta=Ta, Tb=Tb, pab=pab, kind=kf["kind"], instruction=kf["instruction"],
-                        env_id=base.spec.id, episode_id=ep.episode_id, keyframe=i))
+    try:
+        for c in cycles:
+            base.set_cycle(c)  # roles, moved_object and placement of cycle c
+            base.set_state_dict(index_dict(states, ep.cycle_steps[c]))
+            try:
+                clouds = segment_roles_rgbd(base.get_obs(), env, 0, cameras=cameras)
+            except EmptySegmentationError as e:
+                raise DemoError(f"{where} cycle {c}: {e}") from e
+            obj = base.moved_object
+            O0 = _matrix(obj.pose)
+            A0 = _matrix(placement_pose(base))
+            for i, kf in enumerate(ep.keyframes):
+                if int(kf.get("cycle", 0)) != c:
+                    continue
+                name = kf.get("key", kf["kind"])
+                base.set_state_dict(index_dict(states, kf["step"]))
+                Ok = _matrix(obj.pose)
+                tcp = _matrix(base.agent.tcp.pose)
+                recorded_tcp = np.asarray(kf["tcp_pose"][:3])
+                if np.abs(tcp[:3, 3] - recorded_tcp).max() > DIVERGENCE_TOL:
+                    raise DemoError(f"{where}: key-frame {name} TCP restored {tcp[:3, 3]} but recorded {recorded_tcp}")
+                if kf["kind"] == "pick":
+                    pa, Ta = gripper, np.eye(4)
+                    Tb = invert_transform(tcp) @ Ok @ invert_transform(O0)
+                else:
+                    pa, Ta = clouds["a"], invert_transform(A0)
+                    Tb = Ta @ Ok @ invert_transform(O0)
+                pb = clouds["b"]
+                pab = np.concatenate([pa[:, :3] @ Ta[:3, :3].T + Ta[:3, 3], pb[:, :3] @ Tb[:3, :3].T + Tb[:3, 3]])
+                out.append(dict(pa=pa, pb=pb, Ta=Ta, Tb=Tb, pab=pab, kind=kf["kind"], instruction=kf["instruction"],
+                                env_id=base.spec.id, episode_id=ep.episode_id, keyframe=i))
+    finally:
+        base.set_cycle(0)
     return out
 
 

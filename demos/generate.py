@@ -6,7 +6,9 @@ Runs the task's key-frame expert inside ManiSkill's RecordEpisode (obs_mode "non
 source_type "motionplanning") and writes ROOT/ENV_ID/motionplanning/trajectory.{h5,json}. Only successful episodes
 are kept. Seeds are tried in order from --seed (with P processes, process p tries seed + p, seed + p + P, ...),
 and each kept episode's seed is in the json as ManiSkill records it. Every json episode also carries
-`instruction` and `keyframes`: [{kind, step, tcp_pose [x y z qw qx qy qz], roles, instruction}].
+`instruction`, `keyframes`: [{kind, key, cycle, step, tcp_pose [x y z qw qx qy qz], roles, instruction}] and
+`cycle_steps`: the step at which each pick-place cycle began (when the executor pointed the task at it with
+`set_cycle`; [0] for single-cycle tasks), the frame a converter observes that cycle at.
 
 Atomic: episodes are recorded into a hidden temporary folder next to the output and moved into place only when
 the run finishes, so an interrupted run never leaves a file that looks complete.
@@ -70,17 +72,47 @@ def check_env_id(env_id: str) -> None:
 
 
 def keyframe_records(base, steps: dict, tcp_poses: list[np.ndarray]) -> list[dict]:
-    """json records of the key-frames the expert reached, in the task's key-frame order."""
+    """json records of the key-frames the expert reached, in the task's key-frame order. ``steps`` is named by
+    Keyframe.key ("pick", ..., "pick_1", ...: ExecResult.keyframe_steps), which is the kind in single-cycle tasks."""
     out = []
     for kf in base.keyframes(0):
-        if kf.kind not in steps:
+        if kf.key not in steps:
             continue
-        step = int(steps[kf.kind])
+        step = int(steps[kf.key])
         out.append(
-            dict(kind=kf.kind, step=step, tcp_pose=[float(v) for v in tcp_poses[step]], roles=list(kf.roles),
-                 instruction=kf.instruction)
+            dict(kind=kf.kind, key=kf.key, cycle=int(kf.cycle), step=step,
+                 tcp_pose=[float(v) for v in tcp_poses[step]], roles=list(kf.roles), instruction=kf.instruction)
         )
     return out
+
+
+class CycleStarts:
+    """Logs the env step at which each cycle begins: executors (eval.agents.run_cycles) call ``base.set_cycle(k)``
+    right before they observe / plan cycle k, so the instance's set_cycle is wrapped to note elapsed_steps then.
+    The last call per cycle counts (the one the cycle was executed under); cycle 0 begins at the reset."""
+
+    def __init__(self, base):
+        self.base = base
+        self.steps: dict[int, int] = {}
+        inner = base.set_cycle
+
+        def set_cycle(k: int) -> None:
+            inner(k)
+            self.steps[int(k)] = int(base.elapsed_steps[0])
+
+        base.set_cycle = set_cycle
+
+    def clear(self) -> None:
+        self.steps = {}
+
+    def record(self, keyframes: list[dict]) -> list[int]:
+        """[start step of cycle 0, 1, ...] for the cycles that have key-frames."""
+        starts = {**self.steps, 0: 0}
+        cycles = sorted({kf["cycle"] for kf in keyframes})
+        missing = [c for c in cycles if c not in starts]
+        if missing:
+            raise RuntimeError(f"{self.base.spec.id}: the expert ran cycle(s) {missing} without set_cycle")
+        return [starts[c] for c in range(max(cycles) + 1)]
 
 
 def _record(env_id: str, seeds: list[int], want: int, out_dir: str, traj_name: str, max_failures: int,
@@ -100,19 +132,27 @@ def _record(env_id: str, seeds: list[int], want: int, out_dir: str, traj_name: s
                         source_type=SOURCE_TYPE, source_desc=SOURCE_DESC, record_reward=False, save_on_reset=False)
     logged = StepLog(rec)
     solve = get_expert(env_id)
+    starts = CycleStarts(env.unwrapped)
     kept, failed, failures = 0, 0, {}
     bar = tqdm(total=want, desc=f"{env_id} [{position}]", position=position, dynamic_ncols=True, disable=quiet)
     t0 = time.time()
     for seed in seeds:
         if kept >= want or failed > max_failures:
             break
+        starts.clear()
         result = solve(logged, seed=seed)
+        base = env.unwrapped
         if result.success:
+            keyframes = keyframe_records(base, result.keyframe_steps, logged.tcp_poses)
+            cycles = sorted({kf["cycle"] for kf in keyframes})
+            if cycles != list(range(base.num_cycles)):  # "success" must mean every cycle was recorded
+                raise RuntimeError(f"{env_id} seed {seed}: solved, but key-frames of cycles {cycles} only "
+                                   f"(of {base.num_cycles}); key-frame steps {result.keyframe_steps}")
             rec.flush_trajectory()
-            base = env.unwrapped
             ep = rec._json_data["episodes"][-1]
             ep["instruction"] = base.instruction[0]
-            ep["keyframes"] = keyframe_records(base, result.keyframe_steps, logged.tcp_poses)
+            ep["keyframes"] = keyframes
+            ep["cycle_steps"] = starts.record(keyframes)
             dump_json(rec._json_path, rec._json_data, indent=2)
             kept += 1
             bar.update(1)

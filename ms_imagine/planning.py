@@ -23,6 +23,12 @@ Two ways to execute the approach and insertion moves (``ExecConfig.straight_line
 
 Conventions: poses are sapien.Pose (or a batched ManiSkill Pose, sub-env 0) of the Panda TCP (``panda_hand_tcp``,
 z = approach, y = finger closing direction) in the world frame. CPU simulation, one sub-env.
+
+Planning frame: mplib plans in the ROBOT-BASE frame. mplib 0.1.1, given a robot base pose (as ManiSkill's Panda solver
+passes it), poses the arm links in the world frame but an attached body in the base frame, so a held object never
+meets world-frame obstacles (checked: points at the attached box collide only when given in base coordinates).
+``_QuietSolver`` therefore sets mplib's base pose to the identity and converts every goal (``to_base``) and every
+obstacle point (``points_to_base``) from the world frame; joint paths are frame-free. Callers pass world poses.
 """
 
 from __future__ import annotations
@@ -94,7 +100,8 @@ class ExecConfig:
     pose_tol: tuple[float, float] = (0.003, 0.02)
     """(m, rad) end-pose tolerance of a motion; screw plans that end farther off are replaced / corrected"""
     rrt_time: float = 1.5
-    """s of RRTConnect planning time per attempt"""
+    """s of RRTConnect planning time of the first attempt; attempt k (from 0) of a plan_rrt gets (k + 1) times it, so a
+    hard path on a loaded machine still gets enough iterations"""
     rrt_attempts: int = 3
     ik_samples: int = 40
     """random restarts of mplib's IK when choosing an RRT goal configuration"""
@@ -105,8 +112,9 @@ class ExecConfig:
     """m, radius of each obstacle point: the clearance the planner keeps"""
     carry_height: Optional[float] = None
     """m, world TCP height for the transport to preplace: when set, the hand goes straight up to it, turns in place to
-    the preplace orientation, moves level above the preplace pose and descends (mplib 0.1.1's attached box does not
-    register collisions, so a free RRT path cannot be trusted to keep a large held object clear of the placement)"""
+    the preplace orientation, moves level above the preplace pose and descends: a predictable transport that keeps a
+    large held object (a plate, a roll) well above the placement, where the PD arm's lag behind a fast RRT path would
+    eat the planner's clearance"""
     attach_object: bool = True
     """model the grasped object (its oriented bounding box) as attached to the hand while transporting"""
     attach_margin: Optional[float] = None
@@ -192,12 +200,25 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
         )
         self.cfg = cfg
         self.last_info: dict = {}
+        # plan in the robot-base frame (see the module docstring: mplib's attached body ignores its base pose)
+        self.world_to_base = self.base_pose.inv()
+        self.planner.set_base_pose(np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
+
+    def to_base(self, pose: sapien.Pose) -> np.ndarray:
+        """A world pose as mplib's 7-vector goal [p, wxyz] in the robot-base (planning) frame."""
+        b = self.world_to_base * pose
+        return np.concatenate([b.p, b.q])
+
+    def points_to_base(self, pts: np.ndarray) -> np.ndarray:
+        """(N, 3) world points in the robot-base (planning) frame."""
+        T = self.world_to_base.to_transformation_matrix()
+        return np.asarray(pts) @ T[:3, :3].T + T[:3, 3]
 
     def _qpos(self):
         return self.robot.get_qpos().cpu().numpy()[0]
 
     def plan_screw(self, pose: sapien.Pose, collide: bool, attach: bool):
-        goal = np.concatenate([pose.p, pose.q])
+        goal = self.to_base(pose)
         with _quiet():
             for _ in range(2):
                 r = self.planner.plan_screw(
@@ -215,7 +236,7 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
             q[pl.move_group_joint_indices] = plan["position"][-1]
         pl.pinocchio_model.compute_forward_kinematics(q)
         got = pl.pinocchio_model.get_link_pose(pl.link_name_2_idx[pl.move_group])
-        want = pl.transform_goal_to_wrt_base(np.concatenate([pose.p, pose.q]))
+        want = self.to_base(pose)
         dq = abs(float(np.dot(got[3:], want[3:])))
         return float(np.linalg.norm(got[:3] - want[:3])), 2 * float(np.arccos(min(1.0, dq)))
 
@@ -225,7 +246,7 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
         pl = self.planner
         pl.planning_world.set_use_point_cloud(collide)
         pl.planning_world.set_use_attach(attach)
-        goal = pl.transform_goal_to_wrt_base(np.concatenate([pose.p, pose.q]))
+        goal = self.to_base(pose)
         q0 = self._qpos()
         status, sols = pl.IK(goal, q0.copy(), n_init_qpos=self.cfg.ik_samples)
         if status != "Success" or not sols:
@@ -237,14 +258,14 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
             goal_q = self.best_ik(pose, collide, attach)
             if goal_q is None:
                 return None
-            for _ in range(self.cfg.rrt_attempts):
+            for k in range(self.cfg.rrt_attempts):
                 r = self.planner.plan_qpos_to_qpos(
                     [goal_q],
                     self._qpos(),
                     time_step=self.base_env.control_timestep,
                     use_point_cloud=collide,
                     use_attach=attach,
-                    planning_time=self.cfg.rrt_time,
+                    planning_time=self.cfg.rrt_time * (k + 1),  # more time per retry: a loaded CPU plans less per second
                 )
                 if r["status"] == "Success":
                     return r
@@ -275,7 +296,7 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
         q = np.asarray(self._qpos() if q_start is None else q_start, dtype=np.float64).copy()
         pl.pinocchio_model.compute_forward_kinematics(q)
         start = np.asarray(pl.pinocchio_model.get_link_pose(ee))
-        goal = np.asarray(pl.transform_goal_to_wrt_base(np.concatenate([pose.p, pose.q])))
+        goal = self.to_base(pose)
         dist = float(np.linalg.norm(goal[:3] - start[:3]))
         ang = 2 * float(np.arccos(min(1.0, abs(float(np.dot(start[3:], goal[3:]))))))
         n = int(max(2, np.ceil(dist / step), np.ceil(ang / 0.02)))
@@ -367,13 +388,12 @@ class KeyframeExecutor:
         return np.concatenate(pts)
 
     def _set_obstacles(self, include_moved: bool):
-        """Load the world-frame obstacle points (plus the moved object's) into mplib.  ManiSkill's Panda solver gives
-        mplib the robot's base pose, so mplib's planning world is the world frame (checked with a grid of points
-        around the hand: they collide given in world coordinates, not in base coordinates)."""
+        """Load the world-frame obstacle points (plus the moved object's) into mplib, in its robot-base planning
+        frame (see the module docstring)."""
         pts = self.obstacles
         if include_moved:
             pts = np.concatenate([pts, entity_points(self.base.moved_object, 600)])
-        self.solver.planner.update_point_cloud(pts, radius=self.cfg.obstacle_radius)
+        self.solver.planner.update_point_cloud(self.solver.points_to_base(pts), radius=self.cfg.obstacle_radius)
 
     def _attach_moved_object(self):
         """Attach the moved object's oriented bounding box (in the TCP frame, grown by cfg.attach_margin on every
@@ -409,6 +429,8 @@ class KeyframeExecutor:
             plan = self.solver.plan_rrt(pose, collide, attach)
         if plan is None and collide and linear_only:
             plan = self.solver.plan_screw(pose, False, False)
+        if plan is not None and self._unreachable(plan, pose):
+            plan = None
         if plan is None:
             self.failed_stage = stage
             return False
@@ -422,6 +444,13 @@ class KeyframeExecutor:
                 break
             self.solver.run(fix, refine=self.cfg.settle_steps)
         return True
+
+    def _unreachable(self, plan, pose: sapien.Pose) -> bool:
+        """A plan that ends far from its target (10x the pose tolerance): mplib's screw planner "succeeds" toward an
+        unreachable pose by integrating a drifting path (one 2 m out of reach ran 129k env steps), and corrective
+        screws cannot fix that; failing the stage lets a caller try another pose."""
+        ep, er = self.solver.end_error(plan, pose)
+        return ep > 10 * self.cfg.pose_tol[0] or er > 10 * self.cfg.pose_tol[1]
 
     def _line(self, stage: str, pose: sapien.Pose, slow: float = 1.0, fixes: int = 2) -> bool:
         """Straight TCP line to ``pose`` (``_QuietSolver.plan_line``) at ``slow`` times its time-optimal duration,
@@ -462,7 +491,7 @@ class KeyframeExecutor:
         with _quiet():
             pl.planning_world.set_use_point_cloud(False)  # the fingers or the object touch things at the target
             pl.planning_world.set_use_attach(False)
-            goal = pl.transform_goal_to_wrt_base(np.concatenate([target.p, target.q]))
+            goal = solver.to_base(target)
             status, sols = pl.IK(goal, q0.copy(), n_init_qpos=self.cfg.ik_samples)
             for q in sorted(sols, key=solver.ik_cost(q0)) if status == "Success" and sols else []:
                 up = solver.plan_line(above, q_start=q)

@@ -134,14 +134,11 @@ class RealRobotTaskEnv(ImagineTaskEnv):
 
 
 def real_robot_executor(env, cfg=None):
-    """A ms_imagine.planning.KeyframeExecutor whose planner works in the robot-base frame throughout.
+    """A ms_imagine.planning.KeyframeExecutor that attaches the grasped object's own collision mesh and holds still
+    on a zero-length screw.
 
-    mplib 0.1.1, given the robot's base pose (as mani_skill's Panda solver does), poses the arm's links in the world
-    frame but an attached body (the grasped object's box) in the base frame, so an attached body never meets world-
-    frame obstacles (checked: points at the attached box collide only when shifted by the base offset). With the
-    planner's base pose set to the identity and goals, obstacle points and attached bodies all given in the base
-    frame, every collision check is consistent: this executor converts the (world-frame) obstacle points and the goal
-    poses to the base frame, and it attaches the grasped object's own collision mesh.
+    Like every KeyframeExecutor it plans in the robot-base frame (see ms_imagine.planning: mplib 0.1.1 poses an
+    attached body in the base frame whatever the base pose), so the attached mesh meets the obstacle points.
     A screw to where the arm already is (within 1 mm, 0.01 rad; mplib then returns an empty path or fails to time
     it) holds the current configuration instead.
     """
@@ -149,46 +146,24 @@ def real_robot_executor(env, cfg=None):
 
     from .base import collision_mesh
 
-    class _BaseFrameSolver(_QuietSolver):
-        def __init__(self, env, cfg):
-            super().__init__(env, cfg)
-            self._world_to_base = self.base_pose.inv()
-            self.planner.set_base_pose(np.array([0.0, 0, 0, 1, 0, 0, 0]))
-
+    class _HoldingSolver(_QuietSolver):
         def plan_screw(self, pose, collide, attach):
-            goal = self._world_to_base * pose
             try:
-                plan = super().plan_screw(goal, collide, attach)
+                plan = super().plan_screw(pose, collide, attach)
             except RuntimeError:  # mplib's time parameterisation of a (near) zero-length path
                 plan = None
             if plan is None or len(plan["position"]) == 0:
                 here = self._qpos()[None, : len(self.planner.move_group_joint_indices)]
-                ep, er = super().end_error({"position": here}, goal)
+                ep, er = self.end_error({"position": here}, pose)
                 if ep <= 1e-3 and er <= 1e-2:  # already there: hold the current configuration
                     return {"status": "Success", "position": here}
             return plan
 
-        def plan_rrt(self, pose, collide, attach):
-            return super().plan_rrt(self._world_to_base * pose, collide, attach)
-
-        def end_error(self, plan, pose):
-            return super().end_error(plan, self._world_to_base * pose)
-
     class _Executor(KeyframeExecutor):
         def __init__(self, env, cfg):
             super().__init__(env, cfg)
-            self.solver = _BaseFrameSolver(env, self.cfg)
+            self.solver = _HoldingSolver(env, self.cfg)
             self._set_obstacles(include_moved=True)
-
-        def _set_obstacles(self, include_moved: bool):
-            """The world-frame obstacle points (plus the moved object's), given to mplib in the base frame."""
-            from ms_imagine.planning import entity_points
-
-            pts = self.obstacles
-            if include_moved:
-                pts = np.concatenate([pts, entity_points(self.base.moved_object, 600)])
-            T = self.base.agent.robot.pose.sp.inv().to_transformation_matrix()
-            self.solver.planner.update_point_cloud(pts @ T[:3, :3].T + T[:3, 3], radius=self.cfg.obstacle_radius)
 
         def _attach_moved_object(self):
             """Attach the grasped object's collision mesh itself (a BVH: a mug's handle opening and inside stay free)

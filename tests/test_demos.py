@@ -170,3 +170,81 @@ def test_convert_diverged_episode(demos, tmp_path):
 def test_generate_unknown_env_id():
     with pytest.raises(SystemExit, match="unknown env id"):
         G.main(G.Args(env_id="NoSuchTask-v9", num_demos=1))
+
+
+def test_single_cycle_json_keys(demos):
+    """Single-cycle tasks: every key-frame in cycle 0 with key == kind, and the one cycle starts at the reset."""
+    _, js = demos
+    for ep in json.loads(js.read_text())["episodes"]:
+        assert ep["cycle_steps"] == [0]
+        assert all(k["cycle"] == 0 and k["key"] == k["kind"] for k in ep["keyframes"])
+
+
+CHAIRS = "StackThreeChairs-v1"
+
+
+@pytest.fixture(scope="module")
+def chairs(tmp_path_factory):
+    """1 recorded StackThreeChairs-v1 demo (two cycles) and its training set."""
+    root = tmp_path_factory.mktemp("chairs")
+    rc = G.main(G.Args(env_id=CHAIRS, num_demos=1, seed=0, record_dir=str(root), camera_size=CAMERA_SIZE, quiet=True))
+    assert rc == 0
+    h5, js = G.output_paths(str(root), CHAIRS)
+    out = root / "chairs.h5"
+    C.convert([str(h5)], str(out), camera_size=CAMERA_SIZE, quiet=True)
+    return h5, js, out
+
+
+def test_multi_cycle_demo_and_samples(chairs):
+    """Cycle 1 (blue on green) gets its own key-frame steps, its own render at its start and its own roles."""
+    h5, js, out = chairs
+    ep = json.loads(js.read_text())["episodes"][0]
+    kfs = ep["keyframes"]
+    assert [k["key"] for k in kfs] == ["pick", "preplace", "place", "pick_1", "preplace_1", "place_1"]
+    assert [k["cycle"] for k in kfs] == [0, 0, 0, 1, 1, 1]
+    steps = [k["step"] for k in kfs]
+    start1 = ep["cycle_steps"][1]
+    assert ep["cycle_steps"][0] == 0 and steps[:3] == sorted(steps[:3]) and steps[3:] == sorted(steps[3:])
+    assert steps[2] < start1 <= steps[3], "cycle 1 must start after cycle 0's place, before its own pick"
+    assert all("blue" in k["instruction"] for k in kfs[3:]) and all("green" in k["instruction"] for k in kfs[:3])
+
+    samples, _ = read_training_set(out, rigid_tol=1e-3)
+    assert [s.keyframe for s in samples] == list(range(6))
+    assert [s.kind for s in samples] == ["pick", "preplace", "place"] * 2
+    assert [s.instruction for s in samples] == [k["instruction"] for k in kfs]
+    c0, c1 = samples[:3], samples[3:]
+    with h5py.File(h5) as f:
+        actors = f[f"traj_{ep['episode_id']}"]["env_states"]["actors"]
+        at_start1 = {n: actors[f"{n}_chair"][start1, :2] for n in ("red", "green", "blue")}
+    for cyc, name in ((c0, "green"), (c1, "blue")):
+        for s in cyc[1:]:
+            np.testing.assert_array_equal(s.pb, cyc[0].pb)  # one render per cycle
+        # P_b is the moved chair: nearest chair to its centroid (recorded state at cycle 1's start; only the green
+        # chair moved before it), and coloured like it
+        xy = cyc[0].pb[:, :2].mean(0)
+        d = {n: np.linalg.norm(xy - p) for n, p in at_start1.items()}
+        if name == "green":
+            d.pop("green")  # at cycle 0 it still stood at its own slot: compare with the recorded first frame
+            with h5py.File(h5) as f:
+                g0 = f[f"traj_{ep['episode_id']}"]["env_states"]["actors"]["green_chair"][0, :2]
+            d["green"] = np.linalg.norm(xy - g0)
+        assert min(d, key=d.get) == name and d[name] < 0.04, d
+        rgb = cyc[0].pb[:, 3:6].mean(0)
+        assert rgb[{"green": 1, "blue": 2}[name]] == rgb.max(), rgb
+    assert c1[0].pb.shape != c0[0].pb.shape or not np.allclose(c1[0].pb, c0[0].pb)
+    # cycle 1's placement is the stack of red and green: both colours in P_a, more points than the red chair alone
+    pa1 = c1[1].pa[:, 3:6]
+    assert (pa1.argmax(1) == 0).sum() > 10 and (pa1.argmax(1) == 1).sum() > 10
+    assert len(c1[1].pa) > len(c0[1].pa)
+    # ... observed at cycle 1's start (not the first frame): the green chair's points are on the red chair
+    green_xy = c1[1].pa[pa1.argmax(1) == 1, :2].mean(0)
+    assert np.linalg.norm(green_xy - at_start1["red"]) < 0.05
+
+
+def test_convert_multi_cycle_without_cycle_steps(chairs, tmp_path):
+    h5, js, _ = chairs
+    h5c, jsc = _copy((h5, js), tmp_path)
+    meta = json.loads(jsc.read_text())
+    del meta["episodes"][0]["cycle_steps"]
+    jsc.write_text(json.dumps(meta))
+    _expect_error(tmp_path, h5c, "cycle 1 but no start step")

@@ -227,11 +227,11 @@ def test_imagine_agent_runs_every_cycle_with_oracle_policy(env):
     asked = []
 
     class Oracle:
-        def predict_pick(self, cloud_b, text, steps=None):
+        def predict_pick(self, cloud_b, text, steps=None, candidates=1):
             asked.append(("pick", text))
             return SimpleNamespace(pose=pose_to_matrix(base.keyframe_tcp_poses()["pick"])[0].numpy())
 
-        def predict_place(self, pa, pb, text, tcp, stage, steps=None):
+        def predict_place(self, pa, pb, text, tcp, stage, steps=None, candidates=1):
             asked.append((stage, text))
             return SimpleNamespace(pose=pose_to_matrix(base.keyframe_tcp_poses()[stage])[0].numpy())
 

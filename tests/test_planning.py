@@ -1,0 +1,60 @@
+"""ms_imagine.planning: the planner's collision world is consistent (arm links, attached object, obstacle points)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import sapien
+
+import ms_imagine.tasks  # noqa: F401 - registers the envs
+from ms_imagine.planning import ExecConfig, KeyframeExecutor
+
+
+@pytest.fixture(scope="module")
+def executor():
+    env = gym.make("PutKnifeInKnifeBlock-v1", obs_mode="none", control_mode="pd_joint_pos")
+    env.reset(seed=0)
+    yield KeyframeExecutor(env, ExecConfig())
+    env.close()
+
+
+def _collisions(ex: KeyframeExecutor, world_points: np.ndarray, attach: bool) -> set:
+    ex.obstacles = world_points
+    ex._set_obstacles(include_moved=False)
+    pl = ex.solver.planner
+    hits = pl.check_for_env_collision(qpos=ex.solver._qpos(), with_point_cloud=True, use_attach=attach)
+    return {c.link_name1 for c in hits} | {c.link_name2 for c in hits}
+
+
+def test_attached_box_and_links_meet_world_points(executor):
+    """World-frame points at a box attached 15 cm ahead of the TCP collide with it (and only with attach on), points
+    at the hand collide with the hand, and points 30 cm away collide with nothing: the robot base is not at the world
+    origin, so a frame mix-up (mplib 0.1.1 poses attached bodies in the base frame) fails here."""
+    ex = executor
+    base = ex.base
+    assert np.linalg.norm(base.agent.robot.pose.sp.p) > 0.1  # the check is meaningless with the base at the origin
+    tcp = base.agent.tcp.pose.sp
+    local = sapien.Pose([0, 0, 0.15])
+    ex.solver.planner.update_attached_box([0.05, 0.05, 0.05], np.concatenate([local.p, local.q]))
+    grid = np.stack(np.meshgrid(*[np.linspace(-0.02, 0.02, 5)] * 3), -1).reshape(-1, 3)
+    at_box = grid + (tcp * local).p
+    assert "attached_tool" in _collisions(ex, at_box, attach=True)
+    assert not _collisions(ex, at_box, attach=False)
+    hand = next(link for link in base.agent.robot.get_links() if link.name == "panda_hand").pose.sp
+    assert "panda_hand" in _collisions(ex, grid + hand.p, attach=True)
+    assert not _collisions(ex, at_box + [0.0, 0.3, 0.0], attach=True)
+
+
+def test_goals_are_world_poses(executor):
+    """end_error of the current configuration against the current world TCP pose is zero; a screw 4 cm up ends there."""
+    ex = executor
+    tcp = ex.base.agent.tcp.pose.sp
+    here = {"position": ex.solver._qpos()[None, :7]}
+    ep, er = ex.solver.end_error(here, tcp)
+    assert ep < 1e-4 and er < 1e-3
+    up = sapien.Pose([0, 0, 0.04]) * tcp
+    plan = ex.solver.plan_screw(up, False, False)
+    assert plan is not None
+    ep, er = ex.solver.end_error(plan, up)
+    assert ep < 0.003 and er < 0.02
+    ep0, _ = ex.solver.end_error(here, up)
+    assert ep0 > 0.035
