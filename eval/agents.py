@@ -123,6 +123,67 @@ class ScrewPlaceExecutor(KeyframeExecutor):
         return True
 
 
+class Choices:
+    """Poses to try in order (best first): the policy's candidates for one key-frame.  Calling it gives the current
+    one, so it can be passed wherever the executor takes a pose or a callable."""
+
+    def __init__(self, poses: list):
+        if not poses:
+            raise ValueError("Choices needs at least one pose")
+        self.poses = list(poses)
+        self.index = 0
+
+    def __call__(self):
+        return self.poses[self.index]
+
+    def advance(self) -> bool:
+        """Move to the next candidate; False when there is none."""
+        if self.index + 1 >= len(self.poses):
+            return False
+        self.index += 1
+        return True
+
+
+def _resolve_choices(x):
+    return x if isinstance(x, Choices) else None
+
+
+def pick_first_reachable(ex: KeyframeExecutor, pick) -> bool:
+    """ex.pick with each candidate grasp in turn while the pre-pick cannot be planned (nothing has moved then); a
+    plain pose is one candidate."""
+    choices = _resolve_choices(pick)
+    while True:
+        pose = pick() if callable(pick) else pick
+        if ex.pick(pose):
+            return True
+        if ex.failed_stage != "pre_pick" or choices is None or not choices.advance():
+            return False
+        ex.failed_stage = None
+
+
+def place_first_reachable(ex: KeyframeExecutor, preplace, place) -> bool:
+    """ex.place, trying the next preplace candidate while the preplace pose cannot be planned."""
+    choices = _resolve_choices(preplace)
+    while True:
+        if ex.place(preplace, place):
+            return True
+        if ex.failed_stage != "preplace" or choices is None or not choices.advance():
+            return False
+        ex.failed_stage = None
+
+
+def run_keyframes(env, pick, preplace, place, cfg: Optional[ExecConfig] = None) -> ExecResult:
+    """execute_keyframes, with candidate lists (`Choices`) tried in order where a pre-pick or preplace pose cannot
+    be planned.  Planning failures and errors end the episode with failed_stage set; nothing raises."""
+    ex = KeyframeExecutor(env, cfg)
+    try:
+        if pick_first_reachable(ex, pick):
+            place_first_reachable(ex, preplace, place)
+    except Exception as e:  # noqa: BLE001 - as execute_keyframes: a broken plan must not kill an evaluation
+        ex.failed_stage = ex.failed_stage or f"error: {type(e).__name__}: {e}"
+    return ex.result()
+
+
 def run_cycles(env, decide, cfg: Optional[ExecConfig] = None) -> ExecResult:
     """Run every pick-place cycle of the task on a reset env. ``decide(k)`` (called after ``set_cycle(k)``, so it
     sees the cycle's roles) returns (pick, preplace, place): poses, or callables evaluated when the arm gets there;
@@ -138,11 +199,11 @@ def run_cycles(env, decide, cfg: Optional[ExecConfig] = None) -> ExecResult:
         ex = (ScrewPlaceExecutor if base.PLACE_MOTION == "screw" else KeyframeExecutor)(env, cfg)
         try:
             pick, preplace, place = decide(k)
-            if ex.pick(pick() if callable(pick) else pick) and "place" in kinds:
+            if pick_first_reachable(ex, pick) and "place" in kinds:
                 if base.PLACE_MOTION == "screw":
                     ex.place_screw(place)
                 else:
-                    ex.place(preplace, place)
+                    place_first_reachable(ex, preplace, place)
         except Exception as e:  # noqa: BLE001 - as execute_keyframes: a broken plan must not kill an evaluation
             ex.failed_stage = ex.failed_stage or f"error: {type(e).__name__}: {e}"
         res = ex.result()
@@ -191,11 +252,18 @@ class ImagineAgent:
 
     name = "imagine"
 
-    def __init__(self, policy, steps: Optional[int] = None, reobserve: bool = False, cameras=None):
+    def __init__(self, policy, steps: Optional[int] = None, reobserve: bool = False, cameras=None,
+                 candidates: int = 8):
+        """candidates: generations per key-frame, in one batch; the consensus one (Policy._ranked) is tried first
+        and the others, in order, where its pre-pick or preplace pose cannot be planned (e.g. a grasp from the far
+        side of a body of revolution, which a rotation-invariant model cannot tell from the near side)."""
+        if candidates < 1:
+            raise ValueError(f"candidates={candidates}: must be >= 1")
         self.policy = policy
         self.steps = steps
         self.reobserve = reobserve
         self.cameras = cameras
+        self.candidates = candidates
 
     def _clouds(self, env) -> dict:
         from ms_imagine.perception import observe, segment_roles
@@ -212,7 +280,7 @@ class ImagineAgent:
 
             return AgentResult(run_cycles(env, decide, _exec_config(env)), imaginations)
         pick, fns = self._cycle(env, 0, imaginations)
-        res = execute_keyframes(env, pick, fns["preplace"], fns["place"], _exec_config(env))
+        res = run_keyframes(env, pick, fns["preplace"], fns["place"], _exec_config(env))
         return AgentResult(res, imaginations)
 
     def _cycle(self, env, k: int, imaginations: list):
@@ -222,33 +290,37 @@ class ImagineAgent:
         text = {kf.kind: kf.instruction for kf in base.cycle_keyframes(k)}
         clouds = self._clouds(env)  # the only render before the grasp (of this cycle)
         after_lift: dict = {}
-        grasp = self.policy.predict_pick(clouds["b"], text["pick"], steps=self.steps)
+        grasp = self.policy.predict_pick(clouds["b"], text["pick"], steps=self.steps, candidates=self.candidates)
+        grasps = [grasp, *getattr(grasp, "extra", {}).get("alternatives", [])]
         imaginations.append(grasp)
-        pick_pose = grasp.pose
+        pick = Choices([matrix_to_pose(g.pose) for g in grasps])
 
         predicted: dict = {}
 
-        def place_pose(stage: str):
-            def compute():
-                # the executor may ask again (a corrective move); without new observations a second generation
-                # would only resample the noise, so each stage is generated once
-                if stage in predicted:
-                    return predicted[stage]
+        def generate(stage: str):
+            # the executor may ask again (a corrective move); without new observations a second generation
+            # would only resample the noise, so each stage is generated once (with its candidates)
+            if stage not in predicted:
                 if self.reobserve:
                     if not after_lift:  # one render serves preplace and place
                         after_lift["clouds"] = self._clouds(env)
                         after_lift["tcp"] = pose_to_matrix(base.agent.tcp.pose)[0].numpy().astype(np.float64)
-                    now = after_lift["clouds"]
-                    im = self.policy.predict_place(now["a"], now["b"], text[stage], after_lift["tcp"], stage=stage,
-                                                   steps=self.steps)
+                    clouds_now, tcp = after_lift["clouds"], after_lift["tcp"]
                 else:
-                    # object observed where it lay: the grasp pose is the TCP that holds it there
-                    im = self.policy.predict_place(clouds["a"], clouds["b"], text[stage], pick_pose, stage=stage,
-                                                   steps=self.steps)
+                    # the object observed where it lay: the executed grasp pose is the TCP that holds it there
+                    clouds_now, tcp = clouds, grasps[pick.index].pose
+                im = self.policy.predict_place(clouds_now["a"], clouds_now["b"], text[stage], tcp, stage=stage,
+                                               steps=self.steps, candidates=self.candidates)
                 imaginations.append(im)
-                predicted[stage] = matrix_to_pose(im.pose)
-                return predicted[stage]
+                predicted[stage] = [matrix_to_pose(x.pose) for x in (im, *getattr(im, "extra", {}).get("alternatives", []))]
+            return predicted[stage]
 
-            return compute
+        class StageChoices(Choices):  # generated when the arm first gets to the stage
+            def __init__(self, stage):
+                self.stage, self.index = stage, 0
 
-        return matrix_to_pose(pick_pose), {s: place_pose(s) for s in ("preplace", "place")}
+            @property
+            def poses(self):
+                return generate(self.stage)
+
+        return pick, {s: StageChoices(s) for s in ("preplace", "place")}

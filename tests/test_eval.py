@@ -83,3 +83,44 @@ def test_imagine_policy_end_to_end_with_tiny_checkpoint(phone_training_set, tmp_
     assert ep["error"] is None, ep["error"]
     assert (tmp_path / "img" / "PhoneOnBase-v1").glob("*.png")
     assert ep.get("image") and (tmp_path / "img" / "PhoneOnBase-v1" / f"run0_seed{R.TEST_SEED}.png").is_file()
+
+
+def test_imagine_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(monkeypatch):
+    """The best-ranked grasp is out of reach (2 m away): its pre-pick cannot be planned, so the agent goes on to the
+    next candidate, which succeeds; place and preplace come from their first candidates."""
+    from types import SimpleNamespace
+
+    import gymnasium as gym
+    import numpy as np
+
+    from ms_imagine.eval import agents
+    from ms_imagine.geometry import pose_to_matrix
+
+    env = gym.make("PhoneOnBase-v1", obs_mode="none", control_mode="pd_joint_pos", camera_size=48)
+    env.reset(seed=R.TEST_SEED)
+    base = env.unwrapped
+
+    def truth(stage):
+        return pose_to_matrix(base.keyframe_tcp_poses()[stage])[0].numpy().astype(np.float64)
+
+    class TwoGrasps:
+        def predict_pick(self, cloud_b, text, steps=None, candidates=1):
+            far = truth("pick")
+            far[0, 3] += 2.0
+            return SimpleNamespace(pose=far, extra={"alternatives": [SimpleNamespace(pose=truth("pick"))]})
+
+        def predict_place(self, pa, pb, text, tcp, stage, steps=None, candidates=1):
+            return SimpleNamespace(pose=truth(stage), extra={"alternatives": []})
+
+    tried = []
+    pick = agents.KeyframeExecutor.pick
+
+    def spy(self, pose):
+        tried.append(float(agents._sp(pose).p[0]))
+        return pick(self, pose)
+
+    monkeypatch.setattr(agents.KeyframeExecutor, "pick", spy)
+    res = agents.ImagineAgent(TwoGrasps(), candidates=2).run_episode(env)
+    env.close()
+    assert len(tried) == 2 and tried[0] > tried[1] + 1.9
+    assert res.exec.failed_stage is None and res.exec.success, res.exec.message

@@ -149,9 +149,20 @@ class Policy:
 
     @staticmethod
     def _ranked(ims: list[Imagination]) -> Imagination:
-        """The most rigid imagination (smallest Kabsch residual), with the others, best first, in
-        extra["alternatives"]: a generation whose parts are not rigid copies of the inputs is the least trustworthy."""
-        order = sorted(ims, key=lambda im: im.fit_rmse_a + im.fit_rmse_b)
+        """The consensus imagination: the one whose action (pick: the TCP pose; place: the object's motion) is nearest
+        to the others' (median distance, 1 rad counted as 5 cm), with the others, nearest first, in
+        extra["alternatives"].  Independent draws scatter around the model's answer; the medoid is the least noisy
+        of them, and on a symmetric object it sits in the mode most draws chose."""
+        if len(ims) == 1:
+            ims[0].extra["alternatives"] = []
+            return ims[0]
+        T = np.stack([im.pose if im.kind == "pick" else im.motion for im in ims])
+        dt = np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=-1)
+        cos = (np.einsum("iab,jab->ij", T[:, :3, :3], T[:, :3, :3]) - 1) / 2
+        d = dt + 0.05 * np.arccos(np.clip(cos, -1, 1))
+        np.fill_diagonal(d, np.nan)
+        score = np.nanmedian(d, axis=1)
+        order = [ims[i] for i in np.argsort(score, kind="stable")]
         best = order[0]
         best.extra["alternatives"] = order[1:]
         return best
@@ -161,9 +172,9 @@ class Policy:
                      candidates: int = 1) -> Imagination:
         """Grasp pose (world TCP, (4, 4)) for object cloud P_b (n, 6), and the imagined cloud.
 
-        candidates > 1 generates that many in one batch (independent point draws and noise) and returns the most
-        rigid one, with the rest, best first, in extra["alternatives"] (e.g. for an agent to try when a grasp cannot
-        be reached)."""
+        candidates > 1 generates that many in one batch (independent point draws and noise) and returns the consensus
+        one (`_ranked`), with the rest, nearest first, in extra["alternatives"] (e.g. for an agent to try when a grasp
+        cannot be reached)."""
         if self.pick_model is None:
             raise RuntimeError("this Policy has no pick model")
         if candidates < 1:
