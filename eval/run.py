@@ -54,6 +54,9 @@ class Args:
     """Euler steps per generation (default: the checkpoint's config)"""
     reobserve: bool = False
     """render again after the grasp and plan the place from the object as held"""
+    candidates: int = 8
+    """generations per key-frame (one batch): the consensus one is executed, the others tried where it cannot be
+    planned"""
     camera_size: int = 128
     """camera resolution"""
     json: Optional[str] = None
@@ -192,7 +195,7 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
             else:
                 policy = policies[r]
                 out["checkpoint"] = {k: v["path"] for k, v in policy.info.items()}
-                agent = ImagineAgent(policy, steps=args.steps, reobserve=args.reobserve)
+                agent = ImagineAgent(policy, steps=args.steps, reobserve=args.reobserve, candidates=args.candidates)
             episodes = []
             bar = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True, disable=args.quiet)
             for i in bar:
