@@ -109,18 +109,7 @@ class ScrewPlaceExecutor(KeyframeExecutor):
             if not self._move("place", sapien.Pose(T), collide=False, linear_only=True):
                 return False
         self.keyframe_steps["place"] = self.steps
-        if not self.cfg.release:
-            self._hold()
-            return True
-        self.solver.hold_gripper(self.solver.OPEN, self.cfg.gripper_steps)
-        retreat = self.base.agent.tcp.pose.sp * sapien.Pose([0, 0, -self.cfg.retreat_dist])
-        if not self._move("retreat", retreat, collide=False, linear_only=True):  # as place(): back, else up
-            up = sapien.Pose([0, 0, self.cfg.retreat_dist]) * self.base.agent.tcp.pose.sp
-            self.failed_stage = None
-            if not self._move("retreat", up, collide=False, linear_only=True):
-                return False
-        self._hold()
-        return True
+        return self.release_and_retreat()
 
 
 class Choices:

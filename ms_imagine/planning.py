@@ -589,6 +589,11 @@ class KeyframeExecutor:
         if not ok:
             return False
         self.keyframe_steps["place"] = self.steps
+        return self.release_and_retreat()
+
+    def release_and_retreat(self) -> bool:
+        """After the place key-frame: open, back off along the TCP -z (else straight up) and hold still; with
+        cfg.release False only hold.  False when no retreat could be planned."""
         if not self.cfg.release:
             self._hold()
             return True
