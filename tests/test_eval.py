@@ -27,7 +27,9 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     assert isinstance(data["success_once"], float) and data["success_once"] == 1.0
     (ep,) = data["episodes"]
     assert ep["seed"] == R.TEST_SEED and ep["success_once"] and ep["failed_stage"] is None
-    assert 0 < ep["episode_len"] <= 400
+    import gymnasium as gym
+
+    assert 0 < ep["episode_len"] <= gym.spec(env_id).max_episode_steps  # within the task's time limit
     assert "success_once: 1.0000" in capsys.readouterr().out
 
 
