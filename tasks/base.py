@@ -58,6 +58,7 @@ __all__ = [
     "ImagineTaskEnv",
     "ROBOT_BASE_POSE",
     "collision_mesh",
+    "mesh_file",
     "sample_actor_points",
     "world_points",
     "points_in_box",
@@ -139,6 +140,25 @@ def collision_mesh(entity: Entity, world: bool = False):
     if world:
         mesh.apply_transform(entity.pose.sp.to_transformation_matrix())
     return mesh
+
+
+def mesh_file(mesh, stem: str) -> str:
+    """Write ``mesh`` once to a content-addressed cache file (atomic, safe with parallel processes); its path."""
+    import hashlib
+    import os
+    import tempfile
+    from pathlib import Path
+
+    data = mesh.export(file_type="obj")
+    digest = hashlib.sha1(data.encode()).hexdigest()[:12]
+    folder = Path(tempfile.gettempdir()) / "ms_imagine_meshes"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{stem}_{digest}.obj"
+    if not path.exists():
+        tmp = folder / f".{stem}_{digest}.{os.getpid()}.tmp"
+        tmp.write_text(data)
+        os.replace(tmp, path)
+    return str(path)
 
 
 def sample_actor_points(actor: Entity, n: int = 512, seed: int = 0) -> torch.Tensor:

@@ -30,7 +30,7 @@ from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
 from ms_imagine.experts import register_expert
 
-from .base import ImagineTaskEnv, Keyframe, sample_actor_points, yaw_quat
+from .base import ImagineTaskEnv, Keyframe, mesh_file, sample_actor_points, yaw_quat
 
 __all__ = [
     "RealRobotTaskEnv",
@@ -170,27 +170,9 @@ def real_robot_executor(env, cfg=None):
             rather than its bounding box, which would fill the handle that a branch has to enter."""
             obj = self.base.moved_object
             T = self.base.agent.tcp.pose.sp.inv() * obj.pose.sp
-            self.solver.planner.update_attached_mesh(_mesh_file(collision_mesh(obj)), np.concatenate([T.p, T.q]))
+            self.solver.planner.update_attached_mesh(mesh_file(collision_mesh(obj), "attached"), np.concatenate([T.p, T.q]))
 
     return _Executor(env, cfg)
-
-
-def _mesh_file(mesh) -> str:
-    """Write a trimesh once to a content-addressed .obj in the temp dir (atomic, safe with parallel processes)."""
-    import hashlib
-    import os
-    import tempfile
-    from pathlib import Path
-
-    data = mesh.export(file_type="obj")
-    folder = Path(tempfile.gettempdir()) / "ms_imagine_meshes"
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"attached_{hashlib.sha1(data.encode()).hexdigest()[:12]}.obj"
-    if not path.exists():
-        tmp = folder / f".{path.stem}.{os.getpid()}.tmp"
-        tmp.write_text(data)
-        os.replace(tmp, path)
-    return str(path)
 
 
 def solve_real_robot(env, seed: Optional[int] = None, cfg=None, grasp_twins: bool = False, settle: int = 0,

@@ -14,8 +14,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.pose import Pose
 
-from .base import ImagineTaskEnv, Keyframe, detected, sample_actor_points, tcp_pose_from_axes, world_points, yaw_quat
-from .put_toilet_roll_on_stand import _mesh_file
+from .base import ImagineTaskEnv, Keyframe, detected, sample_actor_points, tcp_pose_from_axes, world_points, yaw_quat, mesh_file
 
 # RLBench's 20 colours (rlbench/const.py), the variations of this task.
 COLOURS: tuple[tuple[str, tuple[float, float, float]], ...] = (
@@ -196,10 +195,10 @@ class PutPlateInColoredDishRackEnv(ImagineTaskEnv):
         vol = sum(p.volume for p in pieces) + np.pi * _FLAT_R**2 * _WALL_T
         density = _PLATE_MASS / vol
         for k, piece in enumerate(pieces):
-            b.add_convex_collision_from_file(_mesh_file(piece, f"plate_wall{k}"), material=mat, density=density)
+            b.add_convex_collision_from_file(mesh_file(piece, f"plate_wall{k}"), material=mat, density=density)
         b.add_cylinder_collision(sapien.Pose([0, 0, _WALL_T / 2], up), _FLAT_R, _WALL_T / 2, material=mat, density=density)
         china = sapien.render.RenderMaterial(base_color=[0.93, 0.9, 0.82, 1], roughness=0.3)
-        b.add_visual_from_file(_mesh_file(_plate_visual(), "plate_visual"), material=china)
+        b.add_visual_from_file(mesh_file(_plate_visual(), "plate_visual"), material=china)
         b.initial_pose = sapien.Pose([_TASK_ORIGIN[0], _TASK_ORIGIN[1] - 0.12, _STAND_H])
         self.plate = b.build(name="plate")
         self.moved_object = self.plate

@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import os
-import tempfile
-from pathlib import Path
-
 import numpy as np
 import sapien
 import torch
@@ -22,6 +17,7 @@ from .base import (
     Keyframe,
     detected,
     local_to_world,
+    mesh_file,
     sample_actor_points,
     tcp_pose_from_axes,
     world_points,
@@ -67,20 +63,6 @@ _REST_TCP_XY = (0.012, 0.0)  # where the hand hangs at reset (18 cm up): nothing
 _REST_CLEAR = (0.065, 0.13)  # m, |dx|, |dy| box around it that the stand must leave free
 _REST_CLEAR_ROLL = 0.09  # m, roll axis from the resting hand (roll top 17 cm, fingertips ~17.3 cm)
 _CANDIDATES = 4096  # layouts drawn per reset (~0.7% are valid); the first valid one is used
-
-
-def _mesh_file(mesh: trimesh.Trimesh, stem: str) -> str:
-    """Write ``mesh`` once to a content-addressed cache file (atomic, safe with parallel processes); its path."""
-    data = mesh.export(file_type="obj")
-    digest = hashlib.sha1(data.encode()).hexdigest()[:12]
-    folder = Path(tempfile.gettempdir()) / "ms_imagine_meshes"
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{stem}_{digest}.obj"
-    if not path.exists():
-        tmp = folder / f".{stem}_{digest}.{os.getpid()}.tmp"
-        tmp.write_text(data)
-        os.replace(tmp, path)
-    return str(path)
 
 
 def _ring_sector(r_in: float, r_out: float, half_len: float, a0: float, a1: float) -> trimesh.Trimesh:
@@ -168,10 +150,10 @@ class PutToiletRollOnStandEnv(ImagineTaskEnv):
         pieces = [_ring_sector(_ROLL_RI, _ROLL_RO, _ROLL_HALF_LEN, k * da, (k + 1) * da) for k in range(_ROLL_PIECES)]
         density = _ROLL_MASS / sum(p.volume for p in pieces)
         for k, piece in enumerate(pieces):
-            b.add_convex_collision_from_file(_mesh_file(piece, f"toilet_roll_piece{k}"), material=mat, density=density)
+            b.add_convex_collision_from_file(mesh_file(piece, f"toilet_roll_piece{k}"), material=mat, density=density)
         tube = trimesh.creation.annulus(_ROLL_RI, _ROLL_RO, 2 * _ROLL_HALF_LEN, sections=48)
         paper = sapien.render.RenderMaterial(base_color=[0.96, 0.95, 0.9, 1], roughness=0.9)
-        b.add_visual_from_file(_mesh_file(tube, "toilet_roll_visual"), material=paper)
+        b.add_visual_from_file(mesh_file(tube, "toilet_roll_visual"), material=paper)
         b.initial_pose = sapien.Pose([_TASK_ORIGIN[0], _TASK_ORIGIN[1] + _PLANE_Y, 2 * _PEDESTAL_HALF + _ROLL_HALF_LEN])
         self.roll = b.build(name="toilet_roll")
         self.moved_object = self.roll
