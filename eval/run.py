@@ -63,6 +63,10 @@ class Args:
     """write the results here (atomically)"""
     video_dir: Optional[str] = None
     """write one mp4 per episode here"""
+    video_size: int = 256
+    """video resolution (square; the render camera's default is 512)"""
+    video_every: int = 2
+    """render a video frame every this many control steps (the fps is divided by it, so videos keep real time)"""
     image_dir: Optional[str] = None
     """write per-episode imagination PNGs here (default: next to the videos or the JSON)"""
     quiet: bool = False
@@ -110,13 +114,16 @@ def check_policy_covers(policy, env) -> list[str]:
     return out
 
 
-def make_env(env_id: str, camera_size: int, video: bool):
+def make_env(env_id: str, camera_size: int, video_size: Optional[int] = None):
+    """The evaluation env (no observation rendering: agents render at decision points); video_size: also a render
+    camera of that resolution for videos."""
     import gymnasium as gym
 
     import ms_imagine  # noqa: F401
 
+    video = dict(render_mode="rgb_array", human_render_camera_configs=dict(width=video_size, height=video_size))
     return gym.make(env_id, obs_mode="none", control_mode="pd_joint_pos", reconfiguration_freq=1,
-                    camera_size=camera_size, render_mode="rgb_array" if video else None)
+                    camera_size=camera_size, **(video if video_size else {}))
 
 
 def std_err(values: list[float]) -> float:
@@ -171,18 +178,16 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
     """All runs of one task -> the result dict (JSON layout)."""
     from tqdm import tqdm
 
-    from mani_skill.utils.wrappers.record import RecordEpisode
-
     from ms_imagine.eval.agents import ExpertAgent, ImagineAgent
-    from ms_imagine.wrappers import StepLog
+    from ms_imagine.wrappers import SparseVideoRecorder, StepLog
 
     video = args.video_dir is not None
-    env = make_env(env_id, args.camera_size, video)
+    env = make_env(env_id, args.camera_size, args.video_size if video else None)
     max_steps = env.unwrapped.spec.max_episode_steps or 10**9
     wrapped = env
     if video:
-        wrapped = RecordEpisode(env, str(Path(args.video_dir) / env_id), save_trajectory=False, save_video=True,
-                                info_on_video=False, video_fps=30, save_on_reset=True)
+        wrapped = SparseVideoRecorder(env, str(Path(args.video_dir) / env_id), every=args.video_every,
+                                      save_on_reset=True)
     log = StepLog(wrapped)
     image_root = args.image_dir or args.video_dir or (str(Path(args.json).parent) if args.json else None)
     out = dict(env_id=env_id, policy=args.policy, checkpoint=None, num_episodes=args.num_episodes,

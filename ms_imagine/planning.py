@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Union
 
@@ -100,9 +101,13 @@ class ExecConfig:
     pose_tol: tuple[float, float] = (0.003, 0.02)
     """(m, rad) end-pose tolerance of a motion; screw plans that end farther off are replaced / corrected"""
     rrt_time: float = 1.5
-    """s of RRTConnect planning time of the first attempt; attempt k (from 0) of a plan_rrt gets (k + 1) times it, so a
-    hard path on a loaded machine still gets enough iterations"""
-    rrt_attempts: int = 3
+    """s of RRTConnect planning time of the first attempt; attempt k (from 0) gets (k + 1) times it"""
+    rrt_cpu_budget: float = 9.0
+    """CPU seconds (process time) of RRTConnect attempts per plan. OMPL stops a search by wall time, so on a loaded
+    machine each attempt searches less; attempts go on until this much CPU time is spent, which makes the search,
+    and so the outcome, independent of the load"""
+    rrt_max_attempts: int = 30
+    """hard cap on attempts per plan (a wall-time guard for a machine with almost no CPU to give)"""
     ik_samples: int = 40
     """random restarts of mplib's IK when choosing an RRT goal configuration"""
     collision_roles: tuple[str, ...] = ("a",)
@@ -258,17 +263,28 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
             goal_q = self.best_ik(pose, collide, attach)
             if goal_q is None:
                 return None
-            for k in range(self.cfg.rrt_attempts):
-                r = self.planner.plan_qpos_to_qpos(
-                    [goal_q],
-                    self._qpos(),
-                    time_step=self.base_env.control_timestep,
-                    use_point_cloud=collide,
-                    use_attach=attach,
-                    planning_time=self.cfg.rrt_time * (k + 1),  # more time per retry: a loaded CPU plans less per second
-                )
-                if r["status"] == "Success":
-                    return r
+            return self.rrt(goal_q, self._qpos(), collide, attach)
+
+    def rrt(self, goal_q: np.ndarray, q_start: np.ndarray, collide: bool, attach: bool,
+            accept: Optional[Callable[[dict], bool]] = None):
+        """RRTConnect from ``q_start`` to the joint goal ``goal_q``, attempted until a plan succeeds (and passes
+        ``accept``) or ``cfg.rrt_cpu_budget`` CPU seconds are spent. None when no attempt succeeds."""
+        spent = 0.0
+        for k in range(self.cfg.rrt_max_attempts):
+            if spent >= self.cfg.rrt_cpu_budget:
+                break
+            t0 = time.process_time()
+            r = self.planner.plan_qpos_to_qpos(
+                [goal_q],
+                q_start,
+                time_step=self.base_env.control_timestep,
+                use_point_cloud=collide,
+                use_attach=attach,
+                planning_time=self.cfg.rrt_time * min(k + 1, 3),
+            )
+            spent += time.process_time() - t0
+            if r["status"] == "Success" and (accept is None or accept(r)):
+                return r
         return None
 
     def ik_cost(self, q0: np.ndarray):
@@ -503,15 +519,11 @@ class KeyframeExecutor:
                 pl.planning_world.set_qpos_all(q_above)
                 if pl.planning_world.collide_full():
                     continue
-                for _ in range(2 * self.cfg.rrt_attempts):
-                    r = pl.plan_qpos_to_qpos(
-                        [q_above], q0, time_step=self.base.control_timestep, use_point_cloud=True, use_attach=attach,
-                        planning_time=self.cfg.rrt_time,
-                    )
-                    ok = r["status"] == "Success"
-                    if ok and not solver.path_collides(np.vstack([q0[idx], r["position"]]), attach):
-                        solver.run(r, refine=self.cfg.settle_steps)  # (run skips an empty path: already there)
-                        return True
+                r = solver.rrt(q_above, q0, True, attach,
+                               accept=lambda r: not solver.path_collides(np.vstack([q0[idx], r["position"]]), attach))
+                if r is not None:
+                    solver.run(r, refine=self.cfg.settle_steps)  # (run skips an empty path: already there)
+                    return True
         return self._move(stage, above, collide=True, attach=attach)
 
     def pick(self, pick_pose: PoseLike) -> bool:

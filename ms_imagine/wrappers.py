@@ -1,9 +1,11 @@
-"""A pass-through env wrapper that logs what the key-frame machinery needs after reset and after every step."""
+"""Env wrappers: a pass-through log of what the key-frame machinery needs after every step, and a video recorder
+that renders only every k-th step."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+from mani_skill.utils.wrappers import RecordEpisode
 
 
 class StepLog(gym.Wrapper):
@@ -35,3 +37,27 @@ class StepLog(gym.Wrapper):
     @property
     def steps(self) -> int:
         return len(self.tcp_poses) - 1
+
+
+class SparseVideoRecorder(RecordEpisode):
+    """ManiSkill's RecordEpisode (videos only, same file names and flushing) rendering every ``every``-th step.
+
+    On lavapipe a 512 px render costs ~10x a control step, so a video of every step dominates an evaluation
+    episode. Frames between renders are placeholders dropped at flush, and the fps is divided by ``every``, so the
+    video keeps real time."""
+
+    def __init__(self, env, output_dir: str, every: int = 2, video_fps: int = 30, **kwargs):
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        super().__init__(env, output_dir, save_trajectory=False, save_video=True, info_on_video=False,
+                         video_fps=max(1, round(video_fps / every)), **kwargs)
+        self.every = every
+
+    def capture_image(self, infos=None):
+        if len(self.render_images) % self.every == 0 or not self.render_images:
+            return super().capture_image(infos)
+        return self.render_images[-1]  # placeholder: dropped in flush_video
+
+    def flush_video(self, *args, **kwargs):
+        self.render_images = self.render_images[:: self.every]
+        return super().flush_video(*args, **kwargs)

@@ -126,3 +126,26 @@ def test_imagine_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(m
     env.close()
     assert len(tried) == 2 and tried[0] > tried[1] + 1.9
     assert res.exec.failed_stage is None and res.exec.success, res.exec.message
+
+
+def test_sparse_video_recorder_renders_every_kth_step(tmp_path):
+    """--video-every 3 on 7 steps: frames after reset, steps 3 and 6 (3 of 8), at 30 / 3 fps, 64 px."""
+    import imageio
+
+    from ms_imagine.wrappers import SparseVideoRecorder
+
+    env = R.make_env("PhoneOnBase-v1", 48, video_size=64)
+    rec = SparseVideoRecorder(env, str(tmp_path / "v"), every=3, save_on_reset=True)
+    renders = []
+    orig = env.render
+    env.render = lambda: renders.append(1) or orig()
+    rec.reset(seed=0)
+    hold = env.unwrapped.agent.robot.get_qpos()[:, :8].cpu().numpy()
+    for _ in range(7):
+        rec.step(hold)
+    rec.close()
+    assert len(renders) == 3
+    (video,) = (tmp_path / "v").glob("*.mp4")
+    with imageio.get_reader(str(video)) as reader:
+        fps, count, first = reader.get_meta_data()["fps"], reader.count_frames(), reader.get_data(0)
+    assert fps == pytest.approx(10) and count == 3 and first.shape[:2] == (64, 64)
