@@ -259,9 +259,13 @@ class ImagineDataset(Dataset):
 
     def __init__(self, paths: str | os.PathLike | Sequence[str | os.PathLike], kind: str, num_points: int,
                  voxel_size: float = 0.004, augment: bool = True, center_place_target: bool = True,
-                 sample_kinds: Sequence[str] | None = None, rotate_a: bool = True) -> None:
+                 sample_kinds: Sequence[str] | None = None, rotate_a: bool = True, keep_min: float = 1.0) -> None:
         """sample_kinds: the sample kinds to use (default KIND_GROUPS[kind]); e.g. kind "place" with ("pick",) is a
-        pair-generation model of the pick samples (the pick-part ablation's "place" row)."""
+        pair-generation model of the pick samples (the pick-part ablation's "place" row).  keep_min < 1 (with
+        augment): each draw keeps a uniform fraction in [keep_min, 1] of the voxelised points (random downsampling;
+        the frame is that of the kept points)."""
+        if not 0.0 < keep_min <= 1.0:
+            raise ValueError(f"keep_min={keep_min}: must be in (0, 1]")
         if kind not in KIND_GROUPS:
             raise ValueError(f"kind={kind!r}: must be one of {sorted(KIND_GROUPS)}")
         sample_kinds = tuple(sample_kinds) if sample_kinds else KIND_GROUPS[kind]
@@ -279,6 +283,7 @@ class ImagineDataset(Dataset):
         self.augment = augment
         self.center_place_target = center_place_target
         self.rotate_a = rotate_a
+        self.keep_min = keep_min
         self.samples: list[Sample] = []
         self.file_attrs: dict[str, dict] = {}
         for p in self.paths:
@@ -331,6 +336,10 @@ class ImagineDataset(Dataset):
         (cloud (num_points, C) float32, rows, PCA frame (3, 3) float32 of the whole voxelised cloud)."""
         cloud = torch.from_numpy(getattr(self.samples[i], part)).double()
         voxel_rows = self._rows(i, part)
+        if self.augment and self.keep_min < 1.0:
+            frac = self.keep_min + (1.0 - self.keep_min) * float(torch.rand(()))
+            kept = voxel_rows[torch.rand(voxel_rows.shape[0]) < frac]
+            voxel_rows = kept if kept.shape[0] >= 16 else voxel_rows
         c = cloud[:, :3].mean(0)
         rows = voxel_rows[resample(torch.arange(voxel_rows.shape[0])[:, None], self.num_points)[:, 0]]
         p = cloud[rows]

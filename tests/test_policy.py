@@ -395,6 +395,24 @@ def test_dataset_roundtrip_augmentation_and_kinds(toy_pick, toy_place, tmp_path)
         ImagineDataset(toy_pick, "place", 64)
 
 
+def test_dataset_random_downsampling_keeps_a_fraction_of_the_points(toy_pick):
+    """keep_min=0.3: draws come from a random subset of the voxelised rows (fewer distinct rows than without), the
+    frame is that of the subset, and the targets still match the drawn rows."""
+    torch.manual_seed(0)
+    full = ImagineDataset(toy_pick, "pick", 256, augment=True)
+    thin = ImagineDataset(toy_pick, "pick", 256, augment=True, keep_min=0.3)
+    distinct = lambda ds: np.mean([len(set(ds._draw(0, "pb", torch.eye(3, dtype=torch.float64))[1].tolist()))
+                                   for _ in range(20)])  # noqa: E731
+    assert distinct(thin) < 0.9 * distinct(full)
+    frames = torch.stack([thin._draw(0, "pb", torch.eye(3, dtype=torch.float64))[2] for _ in range(10)])
+    assert not torch.allclose(frames, frames[:1].expand_as(frames))  # recomputed on each subset
+    s, item = thin.samples[1], thin[1]
+    x = item["pb"][:, :3].double() @ item["rot_b"].double() + torch.from_numpy(s.pb[:, :3]).double().mean(0)
+    assert (transform_points(torch.from_numpy(s.Tb).double(), x) - item["target"][256:].double()).abs().max() < 1e-4
+    with pytest.raises(ValueError, match="keep_min"):
+        ImagineDataset(toy_pick, "pick", 64, keep_min=0.0)
+
+
 def test_dataset_bad_files_name_the_file(tmp_path, toy_pick):
     with pytest.raises(FileNotFoundError, match="missing.h5"):
         ImagineDataset(tmp_path / "missing.h5", "pick", 64)

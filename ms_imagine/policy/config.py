@@ -112,6 +112,10 @@ class ImagineConfig:
     """Linear lr warm-up steps."""
     grad_clip: float = 1.0
     """Gradient-norm clip (0 disables)."""
+    augment_keep_min: float = 1.0
+    """Random-downsampling augmentation (the paper trains with it): each training draw keeps a uniform fraction in
+    [augment_keep_min, 1] of a cloud's voxelised points, frames included, as the pick-part protocol does at test time;
+    1 disables it."""
 
     def __post_init__(self) -> None:
         def bad(name: str, value: Any, why: str) -> None:
@@ -194,7 +198,7 @@ class ImagineConfig:
 
     # Fields that do not change the network's weights: a checkpoint may be used with other values of these.
     NON_ARCH_FIELDS = ("name", "voxel_size", "sample_steps", "batch_size", "lr", "weight_decay", "lr_schedule",
-                       "lr_min_ratio", "warmup_steps", "grad_clip", "dropout", "clip_path")
+                       "lr_min_ratio", "warmup_steps", "grad_clip", "dropout", "clip_path", "augment_keep_min")
 
 
 # The paper (Experiments): 2048 points per cloud, PVCNN encoders with 64-d output, CLIP -> 32, 32-d time and mask

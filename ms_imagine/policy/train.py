@@ -169,7 +169,8 @@ def main(args: Args) -> dict:
     torch.manual_seed(args.seed + rank)
     dataset = ImagineDataset(args.data, args.kind, cfg.num_points, cfg.voxel_size, augment=True,
                              center_place_target=cfg.center_place_target, sample_kinds=args.samples,
-                             rotate_a=not (args.kind == "pick" and cfg.pick_gripper_canonical))
+                             rotate_a=not (args.kind == "pick" and cfg.pick_gripper_canonical),
+                             keep_min=cfg.augment_keep_min)
     summary = dataset.summary()
     gripper, tcp_in_gripper = None, None
     if args.kind == "pick":
