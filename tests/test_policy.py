@@ -292,8 +292,18 @@ def test_pick_loss_ignores_the_gripper_part():
 def test_overfit_one_sample_to_2mm(toy_pick):
     """One pick sample, fixed input clouds: the generated object points end < 2 mm (mean) from the target.
 
-    A small member of the cpu family (32 points, width 64) so that it runs in about a minute on a loaded 2-core
-    machine; it typically gets there after 1000-1500 steps."""
+    A small member of the cpu family (32 points, width 64) so that it runs in about a minute; it typically gets there
+    after 1000-1500 steps. The budget is CPU time of one thread, not wall time, so other jobs on the machine slow
+    the test down without failing it."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _overfit_one_sample(toy_pick)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _overfit_one_sample(toy_pick):
     torch.manual_seed(0)
     cfg = get_config("cpu", num_points=32, batch_size=16, lr=3e-3, gen_channels=(64, 64, 64),
                      encoder_channels=(32, 64), encoder_global=64)
@@ -305,9 +315,9 @@ def test_overfit_one_sample_to_2mm(toy_pick):
     pa, pb = item["pa"].expand(B, -1, -1), item["pb"].expand(B, -1, -1)
     target = item["target"].expand(B, -1, -1)
     texts = [item["text"]] * B
-    total, budget = 2400, 150.0
-    t0, err, step = time.perf_counter(), float("inf"), 0
-    while step < total and time.perf_counter() - t0 < budget:
+    total, budget = 2400, 150.0  # steps, CPU seconds
+    t0, err, step = time.process_time(), float("inf"), 0
+    while step < total and time.process_time() - t0 < budget:
         for _ in range(150):
             lr = cfg.lr * min(1.0, (step + 1) / 20) * max(0.02, 0.5 * (1 + math.cos(math.pi * step / 2000)))
             for g in opt.param_groups:
@@ -324,7 +334,7 @@ def test_overfit_one_sample_to_2mm(toy_pick):
         err = float((gen[:, n:] - target[:4, n:]).norm(dim=-1).mean())
         if err < 0.002:
             break
-    assert err < 0.002, f"mean point error {err * 1000:.2f} mm after {step} steps, {time.perf_counter() - t0:.0f} s"
+    assert err < 0.002, f"mean point error {err * 1000:.2f} mm after {step} steps, {time.process_time() - t0:.0f} CPU s"
 
 
 # ---------------------------------------------------------------------------------------------------------------
