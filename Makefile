@@ -13,8 +13,9 @@ test: setup
 quickstart: setup
 	$(CLI) quickstart
 
+# make bench [SECTIONS="experts shipped pickpart flow-steps demo-table"] (default: all but demo-table)
 bench: setup
-	bash .ci/bench
+	bash .ci/bench $(SECTIONS)
 
 clean-venv:
 	rm -rf .venv
