@@ -80,6 +80,18 @@ def _quiet():
         os.close(null)
 
 
+def _plan_or_failure(plan_fn, *args, **kwargs) -> dict:
+    """An mplib plan_* call whose path toppra cannot time-parameterise ("Fail to parameterize path", raised for
+    near-degenerate paths) returns a failed status like any other planning failure, so the caller tries again or
+    another pose instead of losing the episode."""
+    try:
+        return plan_fn(*args, **kwargs)
+    except RuntimeError as e:
+        if "parameterize" not in str(e):
+            raise
+        return {"status": f"TOPP failed: {e}"}
+
+
 def _resolve(p: PoseOrFn) -> PoseLike:
     return p() if callable(p) else p
 
@@ -226,8 +238,9 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
         goal = self.to_base(pose)
         with _quiet():
             for _ in range(2):
-                r = self.planner.plan_screw(
-                    goal, self._qpos(), time_step=self.base_env.control_timestep, use_point_cloud=collide, use_attach=attach
+                r = _plan_or_failure(
+                    self.planner.plan_screw, goal, self._qpos(), time_step=self.base_env.control_timestep,
+                    use_point_cloud=collide, use_attach=attach,
                 )
                 if r["status"] == "Success":
                     return r
@@ -274,7 +287,8 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
             if spent >= self.cfg.rrt_cpu_budget:
                 break
             t0 = time.process_time()
-            r = self.planner.plan_qpos_to_qpos(
+            r = _plan_or_failure(
+                self.planner.plan_qpos_to_qpos,
                 [goal_q],
                 q_start,
                 time_step=self.base_env.control_timestep,

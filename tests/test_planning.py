@@ -58,3 +58,20 @@ def test_goals_are_world_poses(executor):
     assert ep < 0.003 and er < 0.02
     ep0, _ = ex.solver.end_error(here, up)
     assert ep0 > 0.035
+
+
+def test_a_path_toppra_cannot_time_is_a_planning_failure_not_an_error():
+    """mplib raises RuntimeError("Fail to parameterize path") when toppra fails on a near-degenerate path; the
+    executor sees a failed plan (and tries again or another pose); any other error still raises."""
+    from ms_imagine.planning import _plan_or_failure
+
+    def untimable(*a, **k):
+        raise RuntimeError("Fail to parameterize path")
+
+    def broken(*a, **k):
+        raise RuntimeError("something else")
+
+    assert _plan_or_failure(untimable)["status"] != "Success"
+    assert _plan_or_failure(lambda x: {"status": "Success", "x": x}, 3) == {"status": "Success", "x": 3}
+    with pytest.raises(RuntimeError, match="something else"):
+        _plan_or_failure(broken)
