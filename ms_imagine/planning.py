@@ -113,7 +113,7 @@ class ExecConfig:
     pose_tol: tuple[float, float] = (0.003, 0.02)
     """(m, rad) end-pose tolerance of a motion; screw plans that end farther off are replaced / corrected"""
     rrt_time: float = 1.5
-    """s of RRTConnect planning time of the first attempt; attempt k (from 0) gets (k + 1) times it"""
+    """wall s of OMPL planning time of the first RRTConnect attempt; attempt k (from 0) gets min(k + 1, 3) times it"""
     rrt_cpu_budget: float = 9.0
     """CPU seconds (process time) of RRTConnect attempts per plan. OMPL stops a search by wall time, so on a loaded
     machine each attempt searches less; attempts go on until this much CPU time is spent, which makes the search,
