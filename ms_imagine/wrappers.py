@@ -54,7 +54,7 @@ class SparseVideoRecorder(RecordEpisode):
         self.every = every
 
     def capture_image(self, infos=None):
-        if len(self.render_images) % self.every == 0 or not self.render_images:
+        if len(self.render_images) % self.every == 0:
             return super().capture_image(infos)
         return self.render_images[-1]  # placeholder: dropped in flush_video
 
