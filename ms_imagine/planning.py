@@ -29,6 +29,11 @@ passes it), poses the arm links in the world frame but an attached body in the b
 meets world-frame obstacles (checked: points at the attached box collide only when given in base coordinates).
 ``_QuietSolver`` therefore sets mplib's base pose to the identity and converts every goal (``to_base``) and every
 obstacle point (``points_to_base``) from the world frame; joint paths are frame-free. Callers pass world poses.
+
+Reproducibility: RRTConnect (OMPL) and mplib's IK restarts (pinocchio's random configurations, libc ``rand()``) are
+random, and mplib 0.1.1 seeds neither. ``seed_planning_rngs`` seeds both, and the executor reseeds them before every
+sampling call from the episode seed, the env step and a call counter, so one seed gives one episode (as long as an
+RRT search ends before OMPL's wall-time limit, which is the usual case).
 """
 
 from __future__ import annotations
@@ -78,6 +83,36 @@ def _quiet():
             os.dup2(sv, fd)
             os.close(sv)
         os.close(null)
+
+
+_OMPL_SET_SEED = None
+
+
+def seed_planning_rngs(seed: int) -> bool:
+    """Seed OMPL's RNG seed generator (every sampler created after this draws from it) and libc's ``rand()`` (pinocchio's
+    random configurations). Returns False where OMPL's library is not found (planning then stays unseeded)."""
+    import ctypes
+    import glob
+    import os
+
+    global _OMPL_SET_SEED
+    if _OMPL_SET_SEED is None:
+        import mplib
+
+        libs = glob.glob(os.path.join(os.path.dirname(mplib.__file__), os.pardir, "mplib.libs", "libompl*.so*"))
+        try:
+            fn = getattr(ctypes.CDLL(libs[0]), "_ZN4ompl3RNG7setSeedEm")  # ompl::RNG::setSeed(unsigned long)
+            fn.argtypes, fn.restype = [ctypes.c_ulong], None
+            _OMPL_SET_SEED = fn
+        except (IndexError, OSError, AttributeError):
+            _OMPL_SET_SEED = False
+    seed = int(seed) % (2**31 - 1) + 1  # OMPL ignores 0
+    ctypes.CDLL(None).srand(seed)
+    if not _OMPL_SET_SEED:
+        return False
+    with _quiet():  # OMPL logs that sampling had started: intended, the reseed applies to new samplers
+        _OMPL_SET_SEED(seed)
+    return True
 
 
 def _plan_or_failure(plan_fn, *args, **kwargs) -> dict:
@@ -203,8 +238,10 @@ def table_points(center_xy=(-0.05, 0.0), half=(0.40, 0.55), spacing: float = 0.0
 class _QuietSolver(PandaArmMotionPlanningSolver):
     """ManiSkill's Panda solver without prints; plan_* return None on failure."""
 
-    def __init__(self, env, cfg: ExecConfig):
+    def __init__(self, env, cfg: ExecConfig, seed: int = 0):
         base = env.unwrapped
+        self._seed, self._draws = int(seed), 0
+        self.reseed()  # (mplib builds its OMPL planner here)
         super().__init__(
             env,
             debug=False,
@@ -220,6 +257,11 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
         # plan in the robot-base frame (see the module docstring: mplib's attached body ignores its base pose)
         self.world_to_base = self.base_pose.inv()
         self.planner.set_base_pose(np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]))
+
+    def reseed(self):
+        """Seed the planning RNGs from this solver's seed and the number of draws so far (see the module docstring)."""
+        seed_planning_rngs(self._seed * 7919 + self._draws)
+        self._draws += 1
 
     def to_base(self, pose: sapien.Pose) -> np.ndarray:
         """A world pose as mplib's 7-vector goal [p, wxyz] in the robot-base (planning) frame."""
@@ -266,6 +308,7 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
         pl.planning_world.set_use_attach(attach)
         goal = self.to_base(pose)
         q0 = self._qpos()
+        self.reseed()
         status, sols = pl.IK(goal, q0.copy(), n_init_qpos=self.cfg.ik_samples)
         if status != "Success" or not sols:
             return None
@@ -287,6 +330,7 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
             if spent >= self.cfg.rrt_cpu_budget:
                 break
             t0 = time.process_time()
+            self.reseed()
             r = _plan_or_failure(
                 self.planner.plan_qpos_to_qpos,
                 [goal_q],
@@ -387,7 +431,10 @@ class _QuietSolver(PandaArmMotionPlanningSolver):
 class KeyframeExecutor:
     """Runs pick and place key-frames on a reset env (see the module docstring)."""
 
-    def __init__(self, env, cfg: Optional[ExecConfig] = None, obstacle_points: Optional[np.ndarray] = None):
+    def __init__(self, env, cfg: Optional[ExecConfig] = None, obstacle_points: Optional[np.ndarray] = None,
+                 seed: Optional[int] = None):
+        """``seed`` seeds the planner's sampling; None: the env's episode seed and its step count (so the executors of
+        one episode's successive cycles differ, and the same seeded episode plans the same)."""
         self.env = env
         self.base = env.unwrapped
         if self.base.control_mode != "pd_joint_pos":
@@ -395,7 +442,10 @@ class KeyframeExecutor:
         if self.base.num_envs != 1:
             raise ValueError("KeyframeExecutor runs one sub-env (num_envs=1, CPU simulation)")
         self.cfg = cfg or ExecConfig()
-        self.solver = _QuietSolver(env, self.cfg)
+        if seed is None:
+            episode_seed = getattr(self.base, "_episode_seed", None)
+            seed = (0 if episode_seed is None else int(episode_seed[0])) * 100003 + self.steps
+        self.solver = _QuietSolver(env, self.cfg, seed)
         self.keyframe_steps: dict[str, int] = {}
         self.failed_stage: Optional[str] = None
         # straight_lines: joint offset by which the PD arm holding its load settles short of its targets
@@ -522,6 +572,7 @@ class KeyframeExecutor:
             pl.planning_world.set_use_point_cloud(False)  # the fingers or the object touch things at the target
             pl.planning_world.set_use_attach(False)
             goal = solver.to_base(target)
+            solver.reseed()
             status, sols = pl.IK(goal, q0.copy(), n_init_qpos=self.cfg.ik_samples)
             for q in sorted(sols, key=solver.ik_cost(q0)) if status == "Success" and sols else []:
                 up = solver.plan_line(above, q_start=q)

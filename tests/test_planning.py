@@ -75,3 +75,26 @@ def test_a_path_toppra_cannot_time_is_a_planning_failure_not_an_error():
     assert _plan_or_failure(lambda x: {"status": "Success", "x": x}, 3) == {"status": "Success", "x": 3}
     with pytest.raises(RuntimeError, match="something else"):
         _plan_or_failure(broken)
+
+
+def test_seeded_planning_repeats_and_seeds_differ(executor):
+    """Around a wall of obstacle points, RRTConnect to an IK goal (random restarts) gives the same path for the same
+    solver seed and other paths for other seeds: the planner's randomness is there, and seeding controls it (mplib
+    0.1.1 exposes no seed; see ms_imagine.planning.seed_planning_rngs)."""
+    ex = executor
+    tcp = ex.base.agent.tcp.pose.sp
+    goal = sapien.Pose([0, -0.3, 0]) * tcp
+    gx, gz = np.meshgrid(np.linspace(tcp.p[0] - 0.3, tcp.p[0] + 0.3, 40), np.linspace(0.0, tcp.p[2] + 0.15, 30))
+    ex.obstacles = np.stack([gx.ravel(), np.full(gx.size, tcp.p[1] - 0.15), gz.ravel()], 1)
+    ex._set_obstacles(include_moved=False)
+
+    def path(seed):
+        ex.solver._seed, ex.solver._draws = seed, 0
+        plan = ex.solver.plan_rrt(goal, True, False)
+        assert plan is not None
+        return plan["position"]
+
+    first = path(1)
+    np.testing.assert_array_equal(path(1), first)
+    others = [path(s) for s in (2, 3)]
+    assert any(p.shape != first.shape or not np.allclose(p, first) for p in others)
