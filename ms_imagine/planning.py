@@ -498,7 +498,8 @@ class KeyframeExecutor:
 
     def _move(self, stage: str, pose: sapien.Pose, collide: bool, attach: bool = False, linear_only: bool = False) -> bool:
         """Screw motion if it ends on the target (mplib's screw integration drifts on long, rotating moves), else
-        RRTConnect to an IK goal; linear_only moves (approach, slide) stay screws and get corrective screws."""
+        RRTConnect to an IK goal; linear_only moves (approach, slide) stay straight: a screw, else a chained-IK line
+        (``plan_line``), then corrective screws."""
         tol_p, tol_r = self.cfg.pose_tol
         plan = self.solver.plan_screw(pose, collide, attach)
         if plan is not None and not linear_only:
@@ -509,6 +510,9 @@ class KeyframeExecutor:
             plan = self.solver.plan_rrt(pose, collide, attach)
         if plan is None and collide and linear_only:
             plan = self.solver.plan_screw(pose, False, False)
+        if plan is None and linear_only:  # mplib's screw integration failed: the same straight line by chained IK
+            line = self.solver.plan_line(pose)
+            plan = None if line is None else line[0]
         if plan is not None and self._unreachable(plan, pose):
             plan = None
         if plan is None:

@@ -98,3 +98,22 @@ def test_seeded_planning_repeats_and_seeds_differ(executor):
     np.testing.assert_array_equal(path(1), first)
     others = [path(s) for s in (2, 3)]
     assert any(p.shape != first.shape or not np.allclose(p, first) for p in others)
+
+
+def test_a_straight_move_falls_back_to_a_chained_ik_line(monkeypatch):
+    """Where mplib's screw integration fails, a linear_only move (pick approach, place, retreat) takes the same straight
+    line by chained IK (plan_line) and ends on the target, instead of failing the stage."""
+    env = gym.make("PutKnifeInKnifeBlock-v1", obs_mode="none", control_mode="pd_joint_pos")
+    try:
+        env.reset(seed=0)
+        ex = KeyframeExecutor(env, ExecConfig())
+        up = sapien.Pose([0.02, 0, 0.04]) * ex.base.agent.tcp.pose.sp
+        monkeypatch.setattr(ex.solver, "plan_screw", lambda *a, **k: None)
+        assert ex._move("test", up, collide=False, linear_only=True)
+        assert ex.failed_stage is None
+        ep, _ = ex.solver.end_error({"position": ex.solver._qpos()[None, :7]}, up)
+        assert ep < 0.005
+        monkeypatch.setattr(ex.solver, "plan_line", lambda *a, **k: None)
+        assert not ex._move("test", up, collide=False, linear_only=True) and ex.failed_stage == "test"
+    finally:
+        env.close()
