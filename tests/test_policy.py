@@ -133,6 +133,28 @@ def test_encoder_shapes_permutation_and_invariance(preset, frame):
         assert diff > 1e-3  # raw xyz: only augmentation can teach invariance
 
 
+def test_learned_alignment_is_a_rotation_and_keeps_invariance():
+    """encoder_align: the T-Net's output is a proper rotation (the identity at initialisation, something else once its
+    head has weights), and the encoder stays invariant to rotating and translating the input."""
+    from ms_imagine.policy.frames import to_canonical
+
+    cfg = tiny("cpu", encoder_frame="pca", encoder_align=True)
+    torch.manual_seed(0)
+    enc = PointEncoder(cfg).eval()
+    x = make_toy_cloud(2, 64)
+    feats = torch.cat([to_canonical(x[..., :3]) * 10.0, x[..., 3:]], -1)
+    assert torch.allclose(enc.align(feats), torch.eye(3).expand(2, 3, 3), atol=1e-6)
+    torch.nn.init.normal_(enc.align.head[-1].weight, std=0.5)
+    R = enc.align(feats)
+    assert torch.allclose(R.transpose(-1, -2) @ R, torch.eye(3).expand(2, 3, 3), atol=1e-5)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(2), atol=1e-5)
+    assert (R - torch.eye(3)).abs().max() > 0.05
+    g = random_rotations(1, generator=torch.Generator().manual_seed(1))[0]
+    xr = x.clone()
+    xr[..., :3] = x[..., :3] @ g.T - 0.2
+    assert (enc(xr) - enc(x)).abs().max() < 1e-4
+
+
 def make_toy_cloud(batch: int, n: int, seed: int = 0) -> torch.Tensor:
     """Clouds of the toy hammer (asymmetric: a well-defined PCA frame) with colours."""
     from ms_imagine.dataset import toy_object_cloud

@@ -49,6 +49,11 @@ class ImagineConfig:
     """With encoder_frame "pca": compute each cloud's frame from the whole voxelised cloud (preprocessing passes it
     to the model) instead of from the num_points the encoder sees, whose random draws flip a near-symmetric cloud's
     frame often (measured on the StackWine / PhoneOnBase demos: 13-79% of draws)."""
+    encoder_align: bool = False
+    """With encoder_frame "pca": a learned input alignment (PointNet's T-Net, constrained to a rotation) turns the
+    canonical coordinates before the backbone. A PCA frame of a partial cloud jitters between views (measured on the
+    PickPart-v1 demos: 4-10 deg mean within one grasp mode), which the target then has to absorb; the alignment is
+    trained by the flow loss to undo it."""
     encoder_channels: tuple[int, ...] = (64, 128, 256)
     """Widths of the encoder's point / PVConv blocks."""
     encoder_resolutions: tuple[int, ...] = (32, 16, 16)

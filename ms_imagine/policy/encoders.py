@@ -15,7 +15,7 @@ from .config import ImagineConfig
 from .frames import to_canonical
 from .pvcnn import PVCNNEncoder
 
-__all__ = ["PointNetEncoder", "PointEncoder", "COORD_SCALE"]
+__all__ = ["PointNetEncoder", "PointEncoder", "RotationAlign", "rotation_from_6d", "COORD_SCALE"]
 
 COORD_SCALE = 10.0  # network inputs are xyz / 0.1 m, so a tabletop object's coordinates are O(1)
 
@@ -44,6 +44,28 @@ class PointNetEncoder(nn.Module):
         return self.head(torch.cat([h, g.expand(-1, h.shape[1], -1)], dim=-1))
 
 
+def rotation_from_6d(a: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3) rotations: Gram-Schmidt on the two 3-vectors, the columns b1, b2, b1 x b2."""
+    b1 = nn.functional.normalize(a[..., :3], dim=-1)
+    b2 = nn.functional.normalize(a[..., 3:] - (b1 * a[..., 3:]).sum(-1, keepdim=True) * b1, dim=-1)
+    return torch.stack([b1, b2, torch.linalg.cross(b1, b2)], dim=-1)
+
+
+class RotationAlign(nn.Module):
+    """A T-Net that outputs a rotation: (B, N, C) point features -> (B, 3, 3), the identity at initialisation."""
+
+    def __init__(self, in_channels: int, width: int = 128) -> None:
+        super().__init__()
+        self.local = nn.Sequential(nn.Linear(in_channels, 64), nn.SiLU(), nn.Linear(64, width), nn.SiLU())
+        self.head = nn.Sequential(nn.Linear(width, 64), nn.SiLU(), nn.Linear(64, 6))
+        nn.init.zeros_(self.head[-1].weight)
+        with torch.no_grad():
+            self.head[-1].bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+
+    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+        return rotation_from_6d(self.head(self.local(feats).amax(dim=1)))
+
+
 class PointEncoder(nn.Module):
     """phi: (B, N, 6) xyz + rgb (rgb in [0, 1]) -> (B, N, feat_dim)."""
 
@@ -60,6 +82,7 @@ class PointEncoder(nn.Module):
         # a linear path from the (canonical) input to the features: the target of a sample is a rigid, i.e. linear,
         # function of its canonical coordinates, which this makes easy to express precisely
         self.skip = nn.Linear(in_ch, cfg.feat_dim)
+        self.align = RotationAlign(in_ch) if cfg.encoder_align and self.frame == "pca" else None
 
     def canonical_xyz(self, xyz: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
         """frame (B, 3, 3): a PCA frame computed by the caller on the whole cloud, which is centred already (see
@@ -76,10 +99,13 @@ class PointEncoder(nn.Module):
         if frame is not None and frame.shape != (points.shape[0], 3, 3):
             raise ValueError(f"frame must be (B, 3, 3) = {(points.shape[0], 3, 3)}; got {tuple(frame.shape)}")
         xyz = self.canonical_xyz(points[..., :3], frame)
-        if self.use_color:
-            if points.shape[-1] < 6:
-                raise ValueError(f"this encoder uses colour: input must be (B, N, 6); got {tuple(points.shape)}")
-            feats = torch.cat([xyz * COORD_SCALE, points[..., 3:6]], dim=-1)
-        else:
-            feats = xyz * COORD_SCALE
+        if self.use_color and points.shape[-1] < 6:
+            raise ValueError(f"this encoder uses colour: input must be (B, N, 6); got {tuple(points.shape)}")
+
+        def features(xyz):
+            return torch.cat([xyz * COORD_SCALE, points[..., 3:6]], dim=-1) if self.use_color else xyz * COORD_SCALE
+
+        if self.align is not None:
+            xyz = xyz @ self.align(features(xyz))
+        feats = features(xyz)
         return self.backbone(feats, xyz) + self.skip(feats)
