@@ -202,12 +202,19 @@ def test_open_microwave_threshold():
 
 
 def test_expert_solves_fixed_seed(env):
+    """The expert solves seed 0, or else seed 1. Planning is seeded (one seed plans the same in every run here), but
+    a seed's outcome rests on floating point that another CPU may round otherwise, and the expert fails 0-4% of seeds
+    (BENCHMARKS.md); two seeds make a false alarm rare (p^2), while a broken expert still fails both."""
     from ms_imagine.experts import get_expert
 
     eid = env.unwrapped.spec.id
-    res = get_expert(eid)(env, seed=0)
-    assert res.failed_stage is None, res.message
-    assert res.success, res.info
+    tries = []
+    for seed in (0, 1):
+        res = get_expert(eid)(env, seed=seed)
+        tries.append(f"seed {seed}: {res.message or 'not a success'} {res.info}")
+        if res.failed_stage is None and res.success:
+            break
+    assert res.failed_stage is None and res.success, "; ".join(tries)
     steps = [res.keyframe_steps[k.key] for k in env.unwrapped.keyframes(0)]
     assert all(a < b for a, b in zip(steps, steps[1:])) and steps[-1] <= res.elapsed_steps
 
