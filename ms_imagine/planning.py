@@ -32,8 +32,9 @@ obstacle point (``points_to_base``) from the world frame; joint paths are frame-
 
 Reproducibility: RRTConnect (OMPL) and mplib's IK restarts (pinocchio's random configurations, libc ``rand()``) are
 random, and mplib 0.1.1 seeds neither. ``seed_planning_rngs`` seeds both, and the executor reseeds them before every
-sampling call from the episode seed, the env step and a call counter, so one seed gives one episode (as long as an
-RRT search ends before OMPL's wall-time limit, which is the usual case).
+sampling call from the episode seed, the env step and a call counter, so a seeded episode in a fresh process plans
+the same every run (as long as an RRT search ends before OMPL's wall-time limit, the usual case; earlier episodes in
+the same scene can still change its physics by rounding).
 """
 
 from __future__ import annotations
@@ -85,7 +86,7 @@ def _quiet():
         os.close(null)
 
 
-_OMPL_SET_SEED = None
+_SEEDERS = None  # (libc srand, ompl::RNG::setSeed or None), found on first use
 
 
 def seed_planning_rngs(seed: int) -> bool:
@@ -95,23 +96,24 @@ def seed_planning_rngs(seed: int) -> bool:
     import glob
     import os
 
-    global _OMPL_SET_SEED
-    if _OMPL_SET_SEED is None:
+    global _SEEDERS
+    if _SEEDERS is None:
         import mplib
 
         libs = glob.glob(os.path.join(os.path.dirname(mplib.__file__), os.pardir, "mplib.libs", "libompl*.so*"))
         try:
-            fn = getattr(ctypes.CDLL(libs[0]), "_ZN4ompl3RNG7setSeedEm")  # ompl::RNG::setSeed(unsigned long)
-            fn.argtypes, fn.restype = [ctypes.c_ulong], None
-            _OMPL_SET_SEED = fn
+            ompl = getattr(ctypes.CDLL(libs[0]), "_ZN4ompl3RNG7setSeedEm")  # ompl::RNG::setSeed(unsigned long)
+            ompl.argtypes, ompl.restype = [ctypes.c_ulong], None
         except (IndexError, OSError, AttributeError):
-            _OMPL_SET_SEED = False
+            ompl = None
+        _SEEDERS = (ctypes.CDLL(None).srand, ompl)
+    srand, ompl = _SEEDERS
     seed = int(seed) % (2**31 - 1) + 1  # OMPL ignores 0
-    ctypes.CDLL(None).srand(seed)
-    if not _OMPL_SET_SEED:
+    srand(seed)
+    if ompl is None:
         return False
     with _quiet():  # OMPL logs that sampling had started: intended, the reseed applies to new samplers
-        _OMPL_SET_SEED(seed)
+        ompl(seed)
     return True
 
 
