@@ -88,6 +88,8 @@ def test_config_presets_and_validation():
         cpu.replace(language="clip")
     with pytest.raises(ValueError, match="gen_resolutions"):
         paper.replace(gen_resolutions=(8,))
+    with pytest.raises(ValueError, match="encoder_align"):
+        paper.replace(encoder_align=True)  # raw xyz: nothing to align
     with pytest.raises(ValueError, match="unknown config"):
         get_config("gpu")
 

@@ -150,6 +150,8 @@ class ImagineConfig:
             bad("generator", self.generator, f"must be one of {_GENERATORS}")
         if self.encoder_frame not in _FRAMES:
             bad("encoder_frame", self.encoder_frame, f"must be one of {_FRAMES}")
+        if self.encoder_align and self.encoder_frame != "pca":
+            bad("encoder_align", self.encoder_align, 'aligns the PCA frame: needs encoder_frame="pca"')
         if self.language not in _LANGUAGES:
             bad("language", self.language, f"must be one of {_LANGUAGES}")
         if self.lr_schedule not in _SCHEDULES:
