@@ -100,6 +100,18 @@ class Keyframe:
             raise ValueError(f"Keyframe.roles must be a pair; got {self.roles!r}")
 
 
+def pick_and_place(pick: str, preplace: str | None, place: str) -> tuple[Keyframe, ...]:
+    """The usual key-frame sequence and roles: pick (gripper, b), then preplace and place (a, b).
+
+    ``preplace=None`` leaves it out (e.g. a screw place that starts from the grasp).
+    """
+    frames = [Keyframe("pick", ("gripper", "b"), pick)]
+    if preplace is not None:
+        frames.append(Keyframe("preplace", ("a", "b"), preplace))
+    frames.append(Keyframe("place", ("a", "b"), place))
+    return tuple(frames)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Success helpers (batched, torch)
 

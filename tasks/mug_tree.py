@@ -30,7 +30,7 @@ from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
 from ms_imagine.experts import register_expert
 
-from .base import ImagineTaskEnv, Keyframe, mesh_file, sample_actor_points, yaw_quat
+from .base import ImagineTaskEnv, mesh_file, pick_and_place, sample_actor_points, yaw_quat
 
 __all__ = [
     "RealRobotTaskEnv",
@@ -354,10 +354,10 @@ class MugTreeEnv(RealRobotTaskEnv):
         "hang the mug by its handle on a branch of the tree",
         "place the mug on the mug tree",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the mug by its rim"),
-        Keyframe("preplace", ("a", "b"), "move the mug's handle in front of a branch of the mug tree"),
-        Keyframe("place", ("a", "b"), "hang the mug on the branch of the mug tree"),
+    KEYFRAMES = pick_and_place(
+        "pick up the mug by its rim",
+        "move the mug's handle in front of a branch of the mug tree",
+        "hang the mug on the branch of the mug tree",
     )
 
     @property

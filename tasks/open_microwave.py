@@ -16,7 +16,7 @@ from mani_skill.utils.structs.pose import Pose
 from ms_imagine.experts import EXPERT_CONFIGS, register_expert
 from ms_imagine.planning import ExecConfig
 
-from .base import ImagineTaskEnv, Keyframe, tcp_pose_from_axes, yaw_quat
+from .base import ImagineTaskEnv, pick_and_place, tcp_pose_from_axes, yaw_quat
 
 # Geometry (m). Frame link: origin on the table under the body's centre, x = the front (door side), z up.
 # A 28 x 40 x 24 cm shell with 1.5 cm walls; the cavity opens at the front over y -18.5 .. 8.5 cm, the control
@@ -86,10 +86,7 @@ class OpenMicrowaveEnv(ImagineTaskEnv):
         "pull the microwave door open",
         "swing the door of the microwave open",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "grasp the handle of the microwave door"),
-        Keyframe("place", ("a", "b"), "open the microwave door"),
-    )
+    KEYFRAMES = pick_and_place("grasp the handle of the microwave door", None, "open the microwave door")
     REQUIRE_RELEASE = False
     PLACE_MOTION = "screw"
     SUCCESS_ANGLE = float(_SUCCESS_ANGLE)

@@ -9,7 +9,16 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
-from .base import ImagineTaskEnv, Keyframe, detected, local_to_world, points_in_box, tcp_pose_from_axes, world_points, yaw_quat
+from .base import (
+    ImagineTaskEnv,
+    detected,
+    local_to_world,
+    pick_and_place,
+    points_in_box,
+    tcp_pose_from_axes,
+    world_points,
+    yaw_quat,
+)
 
 # Geometry (m). Base frame: centre of the base footprint on the table, z up; the cradle trough runs along x on +y.
 _BASE_PARTS = {  # name: (centre, half size, rgb)
@@ -62,10 +71,10 @@ class PhoneOnBaseEnv(ImagineTaskEnv):
         "place the phone on the base",
         "put the phone back on the base",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the phone by its handle"),
-        Keyframe("preplace", ("a", "b"), "move the phone above the base"),
-        Keyframe("place", ("a", "b"), "put the phone on the base"),
+    KEYFRAMES = pick_and_place(
+        "pick up the phone by its handle",
+        "move the phone above the base",
+        "put the phone on the base",
     )
     PREPLACE_HEIGHT = 0.08
 

@@ -10,7 +10,7 @@ from transforms3d.euler import euler2quat
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
-from .base import ImagineTaskEnv, Keyframe, detected, local_to_world, points_in_box, world_points, yaw_quat
+from .base import ImagineTaskEnv, detected, local_to_world, pick_and_place, points_in_box, world_points, yaw_quat
 
 # Geometry (m). Power-supply frame = RLBench's task base (table top, z up); the wall faces -x, the robot side.
 _HOLE_Y = (-0.034, -0.009)  # hole axes, 2.5 cm apart
@@ -103,10 +103,10 @@ class PlugChargerInPowerSupplyEnv(ImagineTaskEnv):
         "plug the charger into the mains",
         "plug the charger into the wall",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the charger"),
-        Keyframe("preplace", ("a", "b"), "line the charger's prongs up with the holes of the power supply"),
-        Keyframe("place", ("a", "b"), "plug the charger into the power supply"),
+    KEYFRAMES = pick_and_place(
+        "pick up the charger",
+        "line the charger's prongs up with the holes of the power supply",
+        "plug the charger into the power supply",
     )
 
     def __init__(self, *args, hole_clearance: float = _HOLE_CLEARANCE, **kwargs):

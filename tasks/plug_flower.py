@@ -18,7 +18,7 @@ from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
 from ms_imagine.experts import register_expert
 
-from .base import Keyframe, detected, sample_actor_points, tcp_pose_from_axes, yaw_quat
+from .base import detected, pick_and_place, sample_actor_points, tcp_pose_from_axes, yaw_quat
 from .mug_tree import (
     RealRobotTaskEnv,
     add_parts,
@@ -85,10 +85,10 @@ class PlugFlowerEnv(RealRobotTaskEnv):
         "place the flower in the mug",
         "stand the flower in the mug",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the flower by its stem"),
-        Keyframe("preplace", ("a", "b"), "hold the flower upright above the mug"),
-        Keyframe("place", ("a", "b"), "plug the flower into the mug"),
+    KEYFRAMES = pick_and_place(
+        "pick up the flower by its stem",
+        "hold the flower upright above the mug",
+        "plug the flower into the mug",
     )
     PREPLACE_HEIGHT = 0.13
     PLACE_CLEARANCE = 0.01

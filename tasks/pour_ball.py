@@ -17,7 +17,7 @@ from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
 from ms_imagine.experts import register_expert
 
-from .base import Keyframe, detected, sample_actor_points, tcp_pose_from_axes, yaw_quat
+from .base import detected, pick_and_place, sample_actor_points, tcp_pose_from_axes, yaw_quat
 from .mug_tree import (
     RealRobotTaskEnv,
     add_parts,
@@ -88,10 +88,10 @@ class PourBallEnv(RealRobotTaskEnv):
         "pick up the small cup and pour the ball into the green cup",
         "empty the blue cup into the green cup",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the small cup"),
-        Keyframe("preplace", ("a", "b"), "hold the small cup above the big cup"),
-        Keyframe("place", ("a", "b"), "pour the ball into the big cup"),
+    KEYFRAMES = pick_and_place(
+        "pick up the small cup",
+        "hold the small cup above the big cup",
+        "pour the ball into the big cup",
     )
     REQUIRE_RELEASE = False
 

@@ -11,7 +11,7 @@ from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
-from .base import ImagineTaskEnv, Keyframe, detected, local_to_world, points_in_box, world_points, yaw_quat
+from .base import ImagineTaskEnv, detected, local_to_world, pick_and_place, points_in_box, world_points, yaw_quat
 
 # Geometry (m). Knife frame: centre of the handle-blade junction, x toward the blade tip, y across, z through the
 # flat (up when it lies on the board).
@@ -124,10 +124,10 @@ class PutKnifeInKnifeBlockEnv(ImagineTaskEnv):
         "place the knife in the knife block",
         "pick up the knife and leave it in its holder",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the knife by its handle"),
-        Keyframe("preplace", ("a", "b"), "hold the knife blade-down above a slot of the knife block"),
-        Keyframe("place", ("a", "b"), "slide the knife into the slot of the knife block"),
+    KEYFRAMES = pick_and_place(
+        "pick up the knife by its handle",
+        "hold the knife blade-down above a slot of the knife block",
+        "slide the knife into the slot of the knife block",
     )
     PREPLACE_HEIGHT = 0.18  # m along the slot axis: the tip 4 cm above the block top
     PLACE_CLEARANCE = 0.005  # m, let go with the tip 6 mm above the slot floor

@@ -14,7 +14,16 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.pose import Pose
 
-from .base import ImagineTaskEnv, Keyframe, detected, sample_actor_points, tcp_pose_from_axes, world_points, yaw_quat, mesh_file
+from .base import (
+    ImagineTaskEnv,
+    detected,
+    mesh_file,
+    pick_and_place,
+    sample_actor_points,
+    tcp_pose_from_axes,
+    world_points,
+    yaw_quat,
+)
 
 # RLBench's 20 colours (rlbench/const.py), the variations of this task.
 COLOURS: tuple[tuple[str, tuple[float, float, float]], ...] = (
@@ -141,10 +150,10 @@ class PutPlateInColoredDishRackEnv(ImagineTaskEnv):
         "place the plate in the {colour} section of the drying rack",
         "pick up the plate and leave it between the {colour} spokes on the dish rack",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the plate by its rim"),
-        Keyframe("preplace", ("a", "b"), "hold the plate upright above the {colour} section of the dish rack"),
-        Keyframe("place", ("a", "b"), "put the plate between the {colour} pillars of the dish rack"),
+    KEYFRAMES = pick_and_place(
+        "pick up the plate by its rim",
+        "hold the plate upright above the {colour} section of the dish rack",
+        "put the plate between the {colour} pillars of the dish rack",
     )
     PREPLACE_HEIGHT = 0.20  # m: the plate's lower edge clears the 16 cm pillar tops before it is lowered in
     PLACE_CLEARANCE = 0.005  # m, released 5 mm above its resting height

@@ -14,10 +14,10 @@ from mani_skill.utils.structs.pose import Pose
 
 from .base import (
     ImagineTaskEnv,
-    Keyframe,
     detected,
     local_to_world,
     mesh_file,
+    pick_and_place,
     sample_actor_points,
     tcp_pose_from_axes,
     world_points,
@@ -109,10 +109,10 @@ class PutToiletRollOnStandEnv(ImagineTaskEnv):
         "place the toilet roll on the stand",
         "slide the roll onto its holder",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the toilet roll from the side"),
-        Keyframe("preplace", ("a", "b"), "line the toilet roll up with the end of the stand's spindle"),
-        Keyframe("place", ("a", "b"), "slide the toilet roll onto the stand's spindle"),
+    KEYFRAMES = pick_and_place(
+        "pick up the toilet roll from the side",
+        "line the toilet roll up with the end of the stand's spindle",
+        "slide the toilet roll onto the stand's spindle",
     )
     PLACE_CLEARANCE = float(_REST_DROP)  # the place key-frame holds the roll coaxial with the spindle, then lets go
 

@@ -15,7 +15,7 @@ from mani_skill.utils.structs.pose import Pose
 from ms_imagine.experts import EXPERT_CONFIGS, register_expert
 from ms_imagine.planning import ExecConfig
 
-from .base import ImagineTaskEnv, Keyframe, local_to_world, tcp_pose_from_axes, yaw_quat
+from .base import ImagineTaskEnv, local_to_world, pick_and_place, tcp_pose_from_axes, yaw_quat
 
 # Chair geometry (m). Chair frame: on the floor under the seat centre, x = the chair's front, z up.
 _SEAT_HALF = (0.045, 0.045, 0.006)  # seat 9 x 9 x 1.2 cm
@@ -90,15 +90,15 @@ class StackThreeChairsEnv(ImagineTaskEnv):
         "build a stack of three chairs: red at the bottom, then green, then blue",
     )
     CYCLES = (
-        (
-            Keyframe("pick", ("gripper", "b"), "pick up the green chair"),
-            Keyframe("preplace", ("a", "b"), "move the green chair above the red chair"),
-            Keyframe("place", ("a", "b"), "stack the green chair on the red chair"),
+        pick_and_place(
+            "pick up the green chair",
+            "move the green chair above the red chair",
+            "stack the green chair on the red chair",
         ),
-        (
-            Keyframe("pick", ("gripper", "b"), "pick up the blue chair"),
-            Keyframe("preplace", ("a", "b"), "move the blue chair above the green chair"),
-            Keyframe("place", ("a", "b"), "stack the blue chair on the green chair"),
+        pick_and_place(
+            "pick up the blue chair",
+            "move the blue chair above the green chair",
+            "stack the blue chair on the green chair",
         ),
     )
     PLACE_CLEARANCE = 0.008  # released 8 mm above the seat below

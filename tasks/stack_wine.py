@@ -11,7 +11,16 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
-from .base import ImagineTaskEnv, Keyframe, detected, local_to_world, points_in_cylinder, tcp_pose_from_axes, world_points, yaw_quat
+from .base import (
+    ImagineTaskEnv,
+    detected,
+    local_to_world,
+    pick_and_place,
+    points_in_cylinder,
+    tcp_pose_from_axes,
+    world_points,
+    yaw_quat,
+)
 
 # Geometry (m). Rack frame: centre of the rack footprint on the table, z up; slots (grooves between dowels) run
 # along y, the bottle slides in along -y from the +y side.
@@ -72,10 +81,10 @@ class StackWineEnv(ImagineTaskEnv):
         "put the wine away in the {slot} slot",
         "place the wine bottle on the wine rack at the {slot} slot",
     )
-    KEYFRAMES = (
-        Keyframe("pick", ("gripper", "b"), "pick up the wine by the neck"),
-        Keyframe("preplace", ("a", "b"), "preplace the wine in front of the {slot} slot of the rack"),
-        Keyframe("place", ("a", "b"), "place the wine on the rack at the {slot} slot"),
+    KEYFRAMES = pick_and_place(
+        "pick up the wine by the neck",
+        "preplace the wine in front of the {slot} slot of the rack",
+        "place the wine on the rack at the {slot} slot",
     )
     REQUIRE_RELEASE = False
     PLACE_CLEARANCE = 0.015  # slide in 1.5 cm above the resting height (mid-way between the layers), then release
