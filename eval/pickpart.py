@@ -50,13 +50,13 @@ PAPER = {
     "place": {"rot_err_deg": (0.36, 2.34, 7.12), "trans_err_cm": (0.55, 1.05, 1.76)},
 }
 TRAIN_RECIPE = (
-    "  ms-imagine demos generate -e PickPart-v1 -n 1000 -o demos\n"
+    "  ms-imagine demos generate -e PickPart-v1 -n 2000 -o demos\n"
     "  ms-imagine demos convert --traj-path demos/PickPart-v1/motionplanning/trajectory.h5 -o pickpart.h5\n"
-    "  ms-imagine train --data pickpart.h5 --kind pick --config cpu --steps 51000 "
+    "  ms-imagine train --data pickpart.h5 --kind pick --config cpu --steps 69000 "
     "--set augment_keep_min=0.5 encoder_align=true --out {out}/pick\n"
-    "  ms-imagine train --data pickpart.h5 --kind place --samples pick --config cpu --steps 51000 "
+    "  ms-imagine train --data pickpart.h5 --kind place --samples pick --config cpu --steps 69000 "
     "--set augment_keep_min=0.5 encoder_align=true --out {out}/place\n"
-    "(BENCHMARKS.md has the exact runs of the shipped models: 200 demos up to 24000 steps, then 600, then 1000)")
+    "(BENCHMARKS.md has the exact runs of the shipped models: 200 demos up to 24000 steps, then 600, 1000 and 2000)")
 _TWIN = torch.diag(torch.tensor([-1.0, -1.0, 1.0, 1.0], dtype=torch.float64))  # 180 deg about the TCP z axis
 
 
