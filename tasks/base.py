@@ -4,7 +4,8 @@ key-frames with ground-truth gripper poses, and RLBench-style success helpers (D
 A new task subclasses :class:`ImagineTaskEnv` and implements (everything batched over ``num_envs``):
 
 - ``INSTRUCTIONS``: episode instruction templates (``str.format`` fields come from ``instruction_fields``);
-- ``KEYFRAMES``: the (pick, preplace, place) :class:`Keyframe` sequence; its ``instruction`` may use the same fields;
+- ``KEYFRAMES``: the (pick, preplace, place) :class:`Keyframe` sequence, usually ``pick_and_place(...)``; its
+  ``instruction`` may use the same fields;
 - ``_load_task(options)``: build the actors; set ``self.moved_object`` (the actor of role "b");
 - ``_initialize_task(env_idx, options)``: place them, drawing numbers only from ``self._batched_episode_rng[env_idx]``;
 - ``role_entities()``: ``{"a": [placement actors/links], "b": [moved actors/links]}``;
