@@ -30,7 +30,7 @@ import numpy as np
 import tyro
 
 SOURCE_TYPE = "motionplanning"
-SOURCE_DESC = "ms-imagine key-frame expert: ground-truth key-frame poses executed with mplib (ms_imagine.planning)"
+SOURCE_DESC = "ms-imagine key-frame expert: ground-truth key-frame poses executed with mplib (ms_imagine.execution)"
 
 
 @dataclass
@@ -87,7 +87,7 @@ def keyframe_records(base, steps: dict, tcp_poses: list[np.ndarray]) -> list[dic
 
 
 class CycleStarts:
-    """Logs the env step at which each cycle begins: executors (eval.agents.run_cycles) call ``base.set_cycle(k)``
+    """Logs the env step at which each cycle begins: the runner (ms_imagine.execution.runner.run_keyframes) calls ``base.set_cycle(k)``
     right before they observe / plan cycle k, so the instance's set_cycle is wrapped to note elapsed_steps then.
     The last call per cycle counts (the one the cycle was executed under); cycle 0 begins at the reset."""
 
@@ -124,14 +124,13 @@ def _record(env_id: str, seeds: list[int], want: int, out_dir: str, traj_name: s
     import ms_imagine  # noqa: F401
     from mani_skill.utils.io_utils import dump_json
     from mani_skill.utils.wrappers.record import RecordEpisode
-    from ms_imagine.experts import get_expert
+    from ms_imagine.execution.runner import solve_expert
     from ms_imagine.wrappers import StepLog
 
     env = gym.make(env_id, obs_mode="none", control_mode="pd_joint_pos", render_mode=None, **(env_kwargs or {}))
     rec = RecordEpisode(env, out_dir, save_trajectory=True, trajectory_name=traj_name, save_video=False,
                         source_type=SOURCE_TYPE, source_desc=SOURCE_DESC, record_reward=False, save_on_reset=False)
     logged = StepLog(rec)
-    solve = get_expert(env_id)
     starts = CycleStarts(env.unwrapped)
     kept, failed, failures = 0, 0, {}
     bar = tqdm(total=want, desc=f"{env_id} [{position}]", position=position, dynamic_ncols=True, disable=quiet)
@@ -140,7 +139,7 @@ def _record(env_id: str, seeds: list[int], want: int, out_dir: str, traj_name: s
         if kept >= want or failed > max_failures:
             break
         starts.clear()
-        result = solve(logged, seed=seed)
+        result = solve_expert(logged, seed=seed)
         base = env.unwrapped
         if result.success:
             keyframes = keyframe_records(base, result.keyframe_steps, logged.tcp_poses)

@@ -1,46 +1,41 @@
-"""The paper's reported success rates (%, RLBench: 25 test episodes, mean of 3 runs), keyed by our env ids."""
+"""The paper's reported figures, as the task files declare them (``PAPER``, ``SHORT_NAME``; ms_imagine.tasks.registry).
 
-RLBENCH_ORDER = [
-    "PhoneOnBase-v1",
-    "StackWine-v1",
-    "PutPlateInColoredDishRack-v1",
-    "PutToiletRollOnStand-v1",
-    "PlugChargerInPowerSupply-v1",
-    "PutKnifeInKnifeBlock-v1",
-]
-SHORT_NAMES = {
-    "PhoneOnBase-v1": "phone-on-base",
-    "StackWine-v1": "stack-wine",
-    "PutPlateInColoredDishRack-v1": "put-plate",
-    "PutToiletRollOnStand-v1": "put-roll",
-    "PlugChargerInPowerSupply-v1": "plug-charger",
-    "PutKnifeInKnifeBlock-v1": "insert-knife",
-}
+RLBench rows: success (%) on 25 test episodes, the mean of 3 runs, with 1, 5 or 10 demos; the key-frame expert row.
+"""
+
+from __future__ import annotations
+
+__all__ = ["short_name", "paper_success", "rlbench_order"]
 
 
-def _row(*values):
-    return dict(zip(RLBENCH_ORDER, values))
+def _cls(env_id: str):
+    from ms_imagine.tasks.registry import task_class
+
+    return task_class(env_id)
 
 
-PAPER = {
-    ("imagine", 1): _row(4.00, 2.67, 1.33, 2.78, 0.0, 0.0),
-    ("imagine", 5): _row(78.67, 97.33, 0.0, 1.39, 24.00, 38.67),
-    ("imagine", 10): _row(90.67, 97.33, 34.67, 23.61, 26.67, 42.67),
-    ("expert", None): _row(98.67, 100.0, 74.6, 56.0, 72.0, 90.6),
-}
-# Tasks beyond RLBench (10 demos): the paper's success, and its oracle where it gives one.
-PAPER_OTHER = {
-    "MugTree-v1": dict(imagine=80.0),
-    "PlugFlower-v1": dict(imagine=93.3),
-    "PourBall-v1": dict(imagine=93.3),
-    "StackThreeChairs-v1": dict(imagine=48.05, expert=88.0),
-    "OpenMicrowave-v1": dict(imagine=69.33, expert=90.66),
-}
+def short_name(env_id: str) -> str:
+    """The paper's name of a task (e.g. phone-on-base); the env id for a task this package does not have."""
+    try:
+        return _cls(env_id).SHORT_NAME or env_id
+    except KeyError:
+        return env_id
 
 
 def paper_success(env_id: str, policy: str, demos: int | None = 10) -> float | None:
-    """The paper's success (%) for env_id, or None where it reports none."""
-    key = (policy, None if policy == "expert" else demos)
-    if env_id in PAPER.get(key, {}):
-        return PAPER[key][env_id]
-    return PAPER_OTHER.get(env_id, {}).get(policy)
+    """The paper's success (%) for env_id with ``policy`` ("imagine" with ``demos`` demos, or "expert"); None where
+    it reports none."""
+    try:
+        paper = _cls(env_id).PAPER
+    except KeyError:
+        return None
+    if policy == "expert":
+        return paper.get("expert")
+    return paper.get(policy, {}).get(demos)
+
+
+def rlbench_order() -> list[str]:
+    """The six RLBench tasks in the order of the paper's main table."""
+    from ms_imagine.tasks.registry import task_ids
+
+    return task_ids("rlbench")

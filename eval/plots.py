@@ -67,9 +67,9 @@ def success_bar_chart(results: list[dict], policy: str, path: Path, demos: int =
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ms_imagine.eval.paper import SHORT_NAMES, paper_success
+    from ms_imagine.eval.paper import paper_success, short_name
 
-    names = [SHORT_NAMES.get(r["env_id"], r["env_id"]) for r in results]
+    names = [short_name(r["env_id"]) for r in results]
     ours = [100 * r["success_once"] for r in results]
     err = [100 * r["std_err"] for r in results]
     paper = [paper_success(r["env_id"], policy, demos) for r in results]

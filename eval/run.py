@@ -2,7 +2,8 @@
 
     ms-imagine eval -e StackWine-v1 --policy imagine [--checkpoint DIR] -n 25 [--seed 10000] [--runs 3] \
         [--json out.json] [--video-dir videos/]
-    ms-imagine eval -e all --policy expert -n 25          # a table over the six RLBench tasks, like the paper's
+    ms-imagine eval -e rlbench --policy expert -n 25      # a table over the six RLBench tasks, like the paper's
+    ms-imagine eval -e all --policy expert -n 50 --seed 0 # every task
 
 Protocol (ManiSkill's fair evaluation): the env is reconfigured every episode (reconfiguration_freq=1),
 terminations are ignored, and each episode runs the agent's whole key-frame sequence. `success_once` (success at
@@ -36,7 +37,8 @@ CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkp
 @dataclass
 class Args:
     env_id: Annotated[str, tyro.conf.arg(aliases=["-e"])] = "StackWine-v1"
-    """env id, or "all" for the six RLBench tasks"""
+    """env id (the "ms_imagine:" prefix is accepted), a task group (rlbench, real-robot, long-horizon, articulated,
+    ablation), or "all" for every task"""
     policy: Literal["imagine", "expert"] = "imagine"
     """imagine: the Imagination Policy; expert: the ground-truth key-frame poses (the paper's upper bound)"""
     checkpoint: Optional[str] = None
@@ -258,26 +260,34 @@ def write_json(path: str, data) -> None:
 
 
 def print_table(results: list[dict], policy: str) -> None:
-    from ms_imagine.eval.paper import SHORT_NAMES, paper_success
+    from ms_imagine.eval.paper import paper_success, short_name
 
-    print(f"\n{'task':<16} {'success_once':>14} {'at_end':>8} {'len':>6}   paper (10 demos / expert)")
+    print(f"\n{'task':<18} {'success_once':>14} {'at_end':>8} {'len':>6}   paper (10 demos / expert)")
     for r in results:
-        name = SHORT_NAMES.get(r["env_id"], r["env_id"])
+        name = short_name(r["env_id"])
         paper = paper_success(r["env_id"], policy)
         ps = f"{paper:.2f}" if paper is not None else "-"
-        print(f"{name:<16} {100 * r['success_once']:>7.2f} +- {100 * r['std_err']:<5.2f}"
+        print(f"{name:<18} {100 * r['success_once']:>7.2f} +- {100 * r['std_err']:<5.2f}"
               f"{100 * r['success_at_end']:>7.1f} {r['episode_len']:>6.0f}   {ps}")
 
 
-def main(args: Args) -> int:
-    from ms_imagine.eval.paper import RLBENCH_ORDER
-    from ms_imagine.list_tasks import registered_env_ids
+def resolve_env_ids(name: str) -> list[str]:
+    """-e: an env id (with or without the "ms_imagine:" prefix), a task group, or "all"."""
+    from ms_imagine.tasks.registry import TASK_GROUPS, task_ids
 
-    env_ids = RLBENCH_ORDER if args.env_id == "all" else [args.env_id]
-    known = registered_env_ids()
-    missing = [e for e in env_ids if e not in known]
-    if missing:
-        raise SystemExit(f"unknown env id {', '.join(map(repr, missing))}; ms-imagine tasks: {', '.join(known)}")
+    name = name.removeprefix("ms_imagine:")
+    if name == "all":
+        return task_ids()
+    if name in TASK_GROUPS:
+        return task_ids(name)
+    if name not in task_ids():
+        raise SystemExit(f"unknown env id {name!r}; ms-imagine tasks: {', '.join(task_ids())}; "
+                         f"or a group: all, {', '.join(TASK_GROUPS)}")
+    return [name]
+
+
+def main(args: Args) -> int:
+    env_ids = resolve_env_ids(args.env_id)
     if args.num_episodes < 1 or args.runs < 1:
         raise SystemExit("--num-episodes and --runs must be >= 1")
     policies = []

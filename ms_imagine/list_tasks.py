@@ -2,35 +2,47 @@
 
 from __future__ import annotations
 
+import sys
+
 from dataclasses import dataclass
+from typing import Optional
 
 import tyro
 
 
 @dataclass
 class Args:
+    group: Optional[str] = None
+    """only this group's tasks: rlbench, real-robot, long-horizon, articulated or ablation"""
     verbose: bool = False
-    """also print each task's class and max_episode_steps"""
+    """also print each task's group, the paper's name, its class and max_episode_steps"""
 
 
-def registered_env_ids() -> list[str]:
-    """Env ids whose class lives in ms_imagine (importing ms_imagine registers them)."""
-    import ms_imagine  # noqa: F401
+def registered_env_ids(group: Optional[str] = None) -> list[str]:
+    """Env ids of this package's tasks (of one group), in the paper's table order (importing ms_imagine.tasks
+    registers them)."""
+    from ms_imagine.tasks.registry import task_ids
+
+    return task_ids(group)
+
+
+def main(args: Args) -> int:
+    from ms_imagine.tasks.registry import TASK_GROUPS, task_class
+
+    if args.group is not None and args.group not in TASK_GROUPS:
+        print(f"error: --group must be one of {', '.join(TASK_GROUPS)}; got {args.group!r}", file=sys.stderr)
+        return 2
     from mani_skill.utils.registration import REGISTERED_ENVS
 
-    return sorted(i for i, spec in REGISTERED_ENVS.items() if spec.cls.__module__.startswith("ms_imagine."))
-
-
-def main(args: Args) -> None:
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
-    for env_id in registered_env_ids():
+    for env_id in registered_env_ids(args.group):
         if args.verbose:
-            spec = REGISTERED_ENVS[env_id]
-            print(f"{env_id}\t{spec.cls.__module__}.{spec.cls.__name__}\tmax_episode_steps={spec.max_episode_steps}")
+            cls = task_class(env_id)
+            print(f"{env_id}\t{cls.GROUP}\t{cls.SHORT_NAME}\t{cls.__module__}.{cls.__name__}\t"
+                  f"max_episode_steps={REGISTERED_ENVS[env_id].max_episode_steps}")
         else:
             print(env_id)
+    return 0
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    sys.exit(main(tyro.cli(Args)))

@@ -1,40 +1,21 @@
-"""ms-imagine tasks. Importing this package registers every env id with ManiSkill / gymnasium.
+"""ms-imagine tasks. Importing this package registers every task with ManiSkill and gymnasium.
 
-Add a new task by importing its module here and appending its id to RLBENCH_TASKS (or another list); the tests in
-tests/test_tasks.py run over ALL_TASKS.
+A task is one file in this folder, named after its env id, that declares its metadata and execution options as class
+attributes (see base.py). This package imports every module in the folder, so adding a task is adding its file;
+``ms_imagine.tasks.registry`` lists the tasks and their metadata for the CLI, the benchmarks and the tests.
 """
 
-from .base import ImagineTaskEnv, Keyframe  # noqa: F401
-from .phone_on_base import PhoneOnBaseEnv  # noqa: F401
-from .stack_wine import StackWineEnv  # noqa: F401
-from .plug_charger_in_power_supply import PlugChargerInPowerSupplyEnv  # noqa: F401
-from .put_knife_in_knife_block import PutKnifeInKnifeBlockEnv  # noqa: F401
-from .put_plate_in_colored_dish_rack import PutPlateInColoredDishRackEnv  # noqa: F401
-from .put_toilet_roll_on_stand import PutToiletRollOnStandEnv  # noqa: F401
-from .pick_part import PickPartEnv  # noqa: F401
-from .mug_tree import MugTreeEnv  # noqa: F401
-from .plug_flower import PlugFlowerEnv  # noqa: F401
-from .pour_ball import PourBallEnv  # noqa: F401
-from .stack_three_chairs import StackThreeChairsEnv  # noqa: F401
-from .open_microwave import OpenMicrowaveEnv  # noqa: F401
+import importlib as _importlib
+import pkgutil as _pkgutil
 
-RLBENCH_TASKS: list[str] = [
-    "PhoneOnBase-v1",
-    "StackWine-v1",
-    "PlugChargerInPowerSupply-v1",
-    "PutKnifeInKnifeBlock-v1",
-    "PutPlateInColoredDishRack-v1",
-    "PutToiletRollOnStand-v1",
-]
+from ms_imagine.registration import drop_lazy_specs as _drop_lazy_specs
 
-# The paper's tasks beyond RLBench
-OTHER_TASKS: list[str] = [
-    "PickPart-v1",
-    "MugTree-v1",
-    "PlugFlower-v1",
-    "PourBall-v1",
-    "StackThreeChairs-v1",
-    "OpenMicrowave-v1",
-]
+_drop_lazy_specs()
 
-ALL_TASKS: list[str] = [*RLBENCH_TASKS, *OTHER_TASKS]
+from .base import ImagineTaskEnv, Keyframe  # noqa: E402, F401
+
+for _module in _pkgutil.iter_modules(__path__):
+    if _module.name != "registry":  # (last: it lists what the others registered)
+        _importlib.import_module(f"{__name__}.{_module.name}")
+
+from .registry import ALL_TASKS, RLBENCH_TASKS, TASK_GROUPS, task_class, task_ids  # noqa: E402, F401

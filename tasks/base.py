@@ -31,14 +31,18 @@ per-key-frame follows it: ``moved_object``, ``role_entities()``, ``grasp_pose()`
 (``num_cycles == 1``, every key-frame has cycle 0 and key == kind).
 
 Articulated tasks (e.g. OpenMicrowave-v1, role "b" a link): ``set_moved_pose(pose)`` moves the joints to the pose
-(a link cannot be teleported), and ``PLACE_MOTION = "screw"`` tells the executors to reach the place key-frame along
-the screw (twist) from the grasp, which for a hinged link is the hinge arc; ``KEYFRAMES`` may leave out preplace.
+(a link cannot be teleported), and ``EXEC_CONFIG.place_motion = "screw"`` tells the executor to reach the place
+key-frame along the screw (twist) from the grasp, which for a hinged link is the hinge arc; ``KEYFRAMES`` may leave
+out preplace.
+
+Every task declares its metadata (``GROUP``, ``SHORT_NAME``, ``PAPER_ORDER``, ``PAPER``) and its execution options
+(``EXEC_CONFIG``, an ms_imagine.execution.config.ExecConfig) as class attributes.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Sequence, Union
+from typing import Literal, Union
 
 import numpy as np
 import sapien
@@ -53,6 +57,18 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs import Actor, Link
 from mani_skill.utils.structs.pose import Pose
 
+from ms_imagine.execution.config import ExecConfig
+from ms_imagine.sim import (  # noqa: F401  (the task files import these from here)
+    collision_mesh,
+    detected,
+    frame_points,
+    mesh_file,
+    points_in_box,
+    points_in_cylinder,
+    sample_actor_points,
+    world_points,
+)
+
 __all__ = [
     "Keyframe",
     "KEYFRAME_KINDS",
@@ -62,6 +78,7 @@ __all__ = [
     "mesh_file",
     "sample_actor_points",
     "world_points",
+    "frame_points",
     "points_in_box",
     "points_in_cylinder",
     "detected",
@@ -114,116 +131,7 @@ def pick_and_place(pick: str, preplace: str | None, place: str) -> tuple[Keyfram
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Success helpers (batched, torch)
-
-
-def collision_mesh(entity: Entity, world: bool = False):
-    """trimesh of the collision shapes of an Actor / Link (sub-scene 0), in its own frame (or the world frame).
-
-    Unlike mani_skill's get_component_meshes, cylinders and capsules are laid along their local x axis, as PhysX
-    defines them (trimesh builds them along z). Returns None for an entity without shapes.
-    """
-    import sapien.physx as physx
-    import trimesh
-
-    obj = entity._objs[0]
-    comp = obj.find_component_by_type(physx.PhysxRigidBaseComponent) if hasattr(obj, "find_component_by_type") else obj
-    z_to_x = trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0])
-    meshes = []
-    for g in comp.get_collision_shapes():
-        if isinstance(g, physx.PhysxCollisionShapeBox):
-            m = trimesh.creation.box(extents=2 * np.asarray(g.half_size))
-        elif isinstance(g, physx.PhysxCollisionShapeCylinder):
-            m = trimesh.creation.cylinder(radius=g.radius, height=2 * g.half_length, sections=24)
-            m.apply_transform(z_to_x)
-        elif isinstance(g, physx.PhysxCollisionShapeCapsule):
-            m = trimesh.creation.capsule(height=2 * g.half_length, radius=g.radius)
-            m.apply_transform(z_to_x)
-        elif isinstance(g, physx.PhysxCollisionShapeSphere):
-            m = trimesh.creation.icosphere(radius=g.radius)
-        elif isinstance(g, (physx.PhysxCollisionShapeConvexMesh, physx.PhysxCollisionShapeTriangleMesh)):
-            m = trimesh.Trimesh(vertices=np.asarray(g.vertices) * np.asarray(g.scale), faces=g.get_triangles())
-        else:  # planes
-            continue
-        m.apply_transform(g.get_local_pose().to_transformation_matrix())
-        meshes.append(m)
-    if not meshes:
-        return None
-    mesh = trimesh.util.concatenate(meshes)
-    if world:
-        mesh.apply_transform(entity.pose.sp.to_transformation_matrix())
-    return mesh
-
-
-def mesh_file(mesh, stem: str) -> str:
-    """Write ``mesh`` once to a content-addressed cache file (atomic, safe with parallel processes); its path."""
-    import hashlib
-    import os
-    import tempfile
-    from pathlib import Path
-
-    data = mesh.export(file_type="obj")
-    digest = hashlib.sha1(data.encode()).hexdigest()[:12]
-    folder = Path(tempfile.gettempdir()) / "ms_imagine_meshes"
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{stem}_{digest}.obj"
-    if not path.exists():
-        tmp = folder / f".{stem}_{digest}.{os.getpid()}.tmp"
-        tmp.write_text(data)
-        os.replace(tmp, path)
-    return str(path)
-
-
-def sample_actor_points(actor: Entity, n: int = 512, seed: int = 0) -> torch.Tensor:
-    """(n, 3) float32 points sampled uniformly on the collision surface of ``actor`` (sub-scene 0), actor frame.
-
-    Call once at load; the points are rigid with the actor, so ``world_points`` moves them with its pose.
-    """
-    import trimesh
-
-    mesh = collision_mesh(actor)
-    if mesh is None:
-        raise ValueError(f"actor {actor.name!r} has no collision shapes to sample")
-    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
-    return torch.as_tensor(np.asarray(pts), dtype=torch.float32)
-
-
-def world_points(pose: Pose, local_points: torch.Tensor) -> torch.Tensor:
-    """Batched pose (B) x (N, 3) object-frame points -> (B, N, 3) world points."""
-    T = pose.to_transformation_matrix()  # (B, 4, 4)
-    pts = local_points.to(T.device, T.dtype)
-    return pts @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-
-
-def _to_sensor(points: torch.Tensor, sensor: Pose) -> torch.Tensor:
-    T = sensor.to_transformation_matrix()
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    return (points - t[:, None]) @ R  # R^T (p - t), row-vector form
-
-
-def points_in_box(points: torch.Tensor, sensor: Pose, half_xy: Sequence[float], z_range: Sequence[float]):
-    """(B, N, 3) world points -> (B, N) bool: inside the box |x| <= hx, |y| <= hy, z0 <= z <= z1 of the sensor frame
-    (RLBench proximity sensor: z measured from the sensor origin along its z axis)."""
-    q = _to_sensor(points, sensor)
-    return (q[..., 0].abs() <= half_xy[0]) & (q[..., 1].abs() <= half_xy[1]) & (q[..., 2] >= z_range[0]) & (
-        q[..., 2] <= z_range[1]
-    )
-
-
-def points_in_cylinder(points: torch.Tensor, sensor: Pose, radius: float, z_range: Sequence[float]):
-    """(B, N, 3) world points -> (B, N) bool: inside the cylinder of ``radius`` around the sensor z axis,
-    z0 <= z <= z1."""
-    q = _to_sensor(points, sensor)
-    return (q[..., :2].norm(dim=-1) <= radius) & (q[..., 2] >= z_range[0]) & (q[..., 2] <= z_range[1])
-
-
-def detected(inside: torch.Tensor, mode: Union[str, float] = "any") -> torch.Tensor:
-    """(B, N) inside-mask -> (B,) bool. mode "any" (RLBench DetectedCondition), "all", or a fraction in (0, 1]."""
-    if mode == "any":
-        return inside.any(dim=-1)
-    if mode == "all":
-        return inside.all(dim=-1)
-    return inside.float().mean(dim=-1) >= float(mode)
+# Task-building helpers (batched, torch)
 
 
 def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
@@ -275,10 +183,21 @@ class ImagineTaskEnv(BaseEnv):
     SUPPORTED_REWARD_MODES = ["sparse", "none"]
     agent: Panda
 
+    # ---- metadata (ms_imagine.tasks.registry reads these; a new task file needs nothing registered elsewhere)
+    GROUP: str = ""
+    """the paper's family: rlbench, real-robot, long-horizon, articulated or ablation"""
+    SHORT_NAME: str = ""
+    """the paper's name, e.g. phone-on-base"""
+    PAPER_ORDER: int = 99
+    """position in the paper's tables"""
+    PAPER: dict = {}
+    """the paper's success rates (%): {"imagine": {demos: %}, "expert": %, "stages": {metric: %}}"""
+    EXEC_CONFIG: ExecConfig = ExecConfig()
+    """how the key-frames are executed (ms_imagine.execution), for the expert and every agent alike"""
+
     INSTRUCTIONS: tuple[str, ...] = ()
     KEYFRAMES: tuple[Keyframe, ...] = ()
     CYCLES: tuple[tuple[Keyframe, ...], ...] = ()  # multi-cycle tasks: key-frames per cycle (KEYFRAMES is derived)
-    PLACE_MOTION: str = "transport"  # "transport" (lift, carry, preplace, place) or "screw" (along the twist: hinges)
     REQUIRE_RELEASE: bool = True  # NothingGrasped is part of success
     PREPLACE_HEIGHT: float = 0.10  # m, default preplace = goal raised along world z
     PLACE_CLEARANCE: float = 0.0  # m, the place key-frame holds the object this far above its goal (release drop)

@@ -1,275 +1,29 @@
 """MugTree-v1: hang the mug on the mug tree by its handle (the paper's real-robot Mug-Tree task).
 
-This module also holds what the paper's three real-robot setups (MugTree-v1, PlugFlower-v1, PourBall-v1) share:
-:class:`RealRobotTaskEnv` (the 48 x 48 cm workspace with its object and placement halves, three fixed cameras in place
-of the paper's three RealSense D455s, a home pose above the workspace) and :func:`solve_real_robot`, their key-frame
-expert.
-
-Robot: the paper used a UR5 with a Robotiq-85 gripper. Neither asset ships with mani_skill and both need a download,
-which these offline machines cannot do, so the tasks default to the Panda (``robot_uids="panda"``), like the paper's
-simulated experiments (its pick model was trained on the Panda gripper cloud and run on the Robotiq-85).
+The setup it shares with PlugFlower-v1 and PourBall-v1 is :class:`ms_imagine.tasks.real_robot.RealRobotTaskEnv`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Optional
 
 import numpy as np
 import sapien
 import torch
 from transforms3d.euler import euler2quat
 
-from mani_skill.sensors.camera import CameraConfig
-from mani_skill.utils import sapien_utils
 from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix, matrix_to_quaternion
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
-from ms_imagine.experts import register_expert
+from .base import frame_points, pick_and_place, sample_actor_points, yaw_quat
+from .real_robot import RealRobotTaskEnv, object_half_xy
+from .shapes import add_parts, mug_parts, parts_volume
 
-from .base import ImagineTaskEnv, mesh_file, pick_and_place, sample_actor_points, yaw_quat
-
-__all__ = [
-    "RealRobotTaskEnv",
-    "MugTreeEnv",
-    "WORKSPACE_CENTER",
-    "WORKSPACE_HALF",
-    "frame_points",
-    "object_half_xy",
-    "placement_half_xy",
-    "real_robot_executor",
-    "solve_real_robot",
-    "solve_mug_tree",
-    "mug_parts",
-    "add_parts",
-    "parts_volume",
-]
-
-# ---------------------------------------------------------------------------------------------------------------
-# The real-robot setup (shared by MugTree-v1, PlugFlower-v1, PourBall-v1)
-
-WORKSPACE_CENTER = (-0.08, 0.0)  # m, world xy of the 48 x 48 cm workspace's centre (robot base at x = -0.615)
-WORKSPACE_HALF = 0.24  # m; the object half is world y in [0, 0.24], the placement half y in [-0.24, 0]
-_TAPE_W, _TAPE_H = 0.01, 0.0005  # m, tape marking the workspace outline and the dividing line (visual only)
-_CAMERAS = {  # uid: eye (world, m); all three look at the workspace centre, 10 cm above the table
-    "front": (0.36, 0.0, 0.56),
-    "left": (-0.08, 0.58, 0.48),
-    "right": (-0.08, -0.58, 0.48),
-}
-_CAMERA_TARGET = (WORKSPACE_CENTER[0], WORKSPACE_CENTER[1], 0.10)
-_CAMERA_FOV = 1.0  # rad, vertical (the D455's depth FOV is 87 x 58 deg; the images here are square)
-# Home pose: the TableSceneBuilder's Panda rest pose (TCP 17 cm above the table) with the shoulder and elbow turned so
-# that the hand hangs top-down 48 cm above the table, over the whole setup (the mug tree is 31.5 cm tall).
-_HOME_OFFSET = (0.0, -0.3, 0.0, 0.4, 0.0, -0.7, 0.0, 0.0, 0.0)  # rad, added to the rest qpos (its noise kept)
-
-
-def frame_points(pose: Pose, local_points: torch.Tensor, frame: Optional[Pose] = None) -> torch.Tensor:
-    """Batched pose (B) x (N, 3) points in that pose's frame -> (B, N, 3) coordinates in ``frame`` (default: world),
-    as base.world_points but element-wise: evaluate() runs every step, and a (N, 3) x (3, 3) matmul starts torch's
-    thread pool, which costs milliseconds a call on a loaded CPU."""
-    rel = pose if frame is None else frame.inv() * pose
-    T = rel.to_transformation_matrix()
-    pts = local_points.to(T.device, T.dtype)
-    return (pts[None, :, None, :] * T[:, None, :3, :3]).sum(-1) + T[:, None, :3, 3]
-
-
-def object_half_xy(u: np.ndarray, margin_x=(0.06, 0.14), margin_y=(0.08, 0.08)) -> np.ndarray:
-    """(b, 2) uniform [0, 1) draws -> world xy in the object half (y > 0), ``margin`` (m) inside its edges
-    (low, high); x margins default larger on the far side (reach)."""
-    x0, x1 = WORKSPACE_CENTER[0] - WORKSPACE_HALF + margin_x[0], WORKSPACE_CENTER[0] + WORKSPACE_HALF - margin_x[1]
-    y0, y1 = margin_y[0], WORKSPACE_HALF - margin_y[1]
-    return np.stack([x0 + (x1 - x0) * u[:, 0], y0 + (y1 - y0) * u[:, 1]], -1)
-
-
-def placement_half_xy(u: np.ndarray, margin_x=(0.06, 0.14), margin_y=(0.08, 0.08)) -> np.ndarray:
-    """As :func:`object_half_xy`, in the placement half (y < 0); margin_y is (near the divider, near the edge)."""
-    xy = object_half_xy(u, margin_x, margin_y)
-    xy[:, 1] = -xy[:, 1]
-    return xy
-
-
-class RealRobotTaskEnv(ImagineTaskEnv):
-    """Base of the paper's real-robot setups: a 48 x 48 cm workspace on the table (centre at world (-0.08, 0)), split
-    by a line of tape into the object half (world y > 0, where the object to move starts) and the placement half
-    (y < 0), seen by three fixed cameras (front, left, right; the paper's three RealSense D455s). The arm starts
-    in a home pose with the hand 48 cm above the table, clear of tall placements. The paper's UR5 + Robotiq-85 are
-    not available offline; the robot is the Panda (``robot_uids``, see the module docstring).
-    """
-
-    CAMERA_UIDS = tuple(_CAMERAS)
-
-    def _camera_configs(self) -> list[CameraConfig]:
-        s = self.camera_size
-        return [
-            CameraConfig(uid, sapien_utils.look_at(list(eye), list(_CAMERA_TARGET)), s, s, _CAMERA_FOV, 0.01, 3.0)
-            for uid, eye in _CAMERAS.items()
-        ]
-
-    @property
-    def _default_human_render_camera_configs(self):
-        pose = sapien_utils.look_at([0.40, -0.55, 0.62], [-0.10, -0.02, 0.12])
-        return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 10.0)
-
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
-        b = self.scene.create_actor_builder()
-        mat = sapien.render.RenderMaterial(base_color=[0.95, 0.85, 0.2, 1])
-        cx, cy, h = WORKSPACE_CENTER[0], WORKSPACE_CENTER[1], WORKSPACE_HALF
-        strips = [((cx, cy + s * h, _TAPE_H), (h + _TAPE_W / 2, _TAPE_W / 2, _TAPE_H)) for s in (1, -1)]
-        strips += [((cx + s * h, cy, _TAPE_H), (_TAPE_W / 2, h + _TAPE_W / 2, _TAPE_H)) for s in (1, -1)]
-        strips.append(((cx, cy, _TAPE_H), (h, _TAPE_W / 2, _TAPE_H)))  # the line between the two halves
-        for c, half in strips:
-            b.add_box_visual(sapien.Pose(c), half, material=mat)
-        b.initial_pose = sapien.Pose()
-        self.workspace = b.build_static(name="workspace_tape")
-
-    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        super()._initialize_episode(env_idx, options)
-        with torch.device(self.device):
-            qpos = self.agent.robot.get_qpos()[env_idx] + torch.tensor(_HOME_OFFSET, device=self.device)
-            self.agent.reset(qpos)
-
-
-def real_robot_executor(env, cfg=None):
-    """A ms_imagine.planning.KeyframeExecutor that attaches the grasped object's own collision mesh and holds still
-    on a zero-length screw.
-
-    Like every KeyframeExecutor it plans in the robot-base frame (see ms_imagine.planning: mplib 0.1.1 poses an
-    attached body in the base frame whatever the base pose), so the attached mesh meets the obstacle points.
-    A screw to where the arm already is (within 1 mm, 0.01 rad; mplib then returns an empty path or fails to time
-    it) holds the current configuration instead.
-    """
-    from ms_imagine.planning import KeyframeExecutor, _QuietSolver
-
-    from .base import collision_mesh
-
-    class _HoldingSolver(_QuietSolver):
-        def plan_screw(self, pose, collide, attach):
-            try:
-                plan = super().plan_screw(pose, collide, attach)
-            except RuntimeError:  # mplib's time parameterisation of a (near) zero-length path
-                plan = None
-            if plan is None or len(plan["position"]) == 0:
-                here = self._qpos()[None, : len(self.planner.move_group_joint_indices)]
-                ep, er = self.end_error({"position": here}, pose)
-                if ep <= 1e-3 and er <= 1e-2:  # already there: hold the current configuration
-                    return {"status": "Success", "position": here}
-            return plan
-
-    class _Executor(KeyframeExecutor):
-        def __init__(self, env, cfg):
-            super().__init__(env, cfg)
-            self.solver = _HoldingSolver(env, self.cfg)
-            self._set_obstacles(include_moved=True)
-
-        def _attach_moved_object(self):
-            """Attach the grasped object's collision mesh itself (a BVH: a mug's handle opening and inside stay free)
-            rather than its bounding box, which would fill the handle that a branch has to enter."""
-            obj = self.base.moved_object
-            T = self.base.agent.tcp.pose.sp.inv() * obj.pose.sp
-            self.solver.planner.update_attached_mesh(mesh_file(collision_mesh(obj), "attached"), np.concatenate([T.p, T.q]))
-
-    return _Executor(env, cfg)
-
-
-def solve_real_robot(env, seed: Optional[int] = None, cfg=None, grasp_twins: bool = False, settle: int = 0,
-                     rest=(0.02, 0.5)):
-    """Key-frame expert of the real-robot tasks: reset with ``seed``, then ms_imagine.planning's stages (pre-pick, pick,
-    close, lift, preplace, place, and unless ``cfg.release`` is False open and retreat) on the task's ground-truth
-    key-frame poses, preplace and place computed from the grasp as it is when the arm gets there, with the planner of
-    :func:`real_robot_executor`. With ``grasp_twins`` a pre-pick or pick approach that cannot be planned is retried
-    with the grasp turned 180 deg about its approach axis (the same parallel-jaw grasp; the wrist's joint range may
-    allow only one).
-    With ``settle`` > 0 the arm then stays still until the moved object is at rest (``rest``: m/s, rad/s), at most
-    ``settle`` more env steps. Returns an ms_imagine.planning.ExecResult.
-    """
-    from ms_imagine.experts import EXPERT_CONFIGS
-    from ms_imagine.planning import ExecConfig
-
-    env.reset(seed=seed)
-    base = env.unwrapped
-    if cfg is None:
-        cfg = EXPERT_CONFIGS.get(base.spec.id if base.spec is not None else "", None) or ExecConfig()
-    ex = real_robot_executor(env, cfg)
-    try:
-        pick = base.keyframe_tcp_poses()["pick"].sp
-        ok = ex.pick(pick)
-        if not ok and grasp_twins and ex.failed_stage in ("pre_pick", "pick"):
-            ex.failed_stage = None
-            ok = ex.pick(pick * sapien.Pose(q=[0.0, 0.0, 0.0, 1.0]))
-        if ok and ex.place(lambda: base.keyframe_tcp_poses()["preplace"], lambda: base.keyframe_tcp_poses()["place"]):
-            for _ in range(settle):
-                if bool(base.moved_object.is_static(*rest)[0]):
-                    break
-                ex.solver.hold_gripper(ex.solver.gripper_state, 1)
-    except Exception as e:  # noqa: BLE001 - as execute_keyframes: a failed plan ends the episode, not the run
-        ex.failed_stage = ex.failed_stage or f"error: {type(e).__name__}: {e}"
-    return ex.result()
-
-
-def mug_parts(radius: float, height: float, wall: float, floor: float, handle: Optional[dict] = None, n: int = 16):
-    """Primitives of a mug (frame: bottom centre, z up, handle on +x): [(kind, pose, size)], kind "box" (size = half
-    extents) or "cylinder" (size = (radius, half length), local x), n wall boxes around a floor disc, and a C handle of
-    two stubs and an outer bar from ``handle`` = dict(z=(lower, upper) inner faces of the stubs, x=inner face of the
-    bar, t=bar / stub thickness, w=half width along y)."""
-    parts = [("cylinder", sapien.Pose([0, 0, floor / 2], euler2quat(0, -np.pi / 2, 0)), (radius, floor / 2))]
-    r = radius - wall / 2
-    seg = 2 * math.pi * r / n * 1.08
-    zc, hz = (floor + height) / 2, (height - floor) / 2
-    for i in range(n):
-        a = 2 * math.pi * (i + 0.5) / n
-        parts.append(("box", sapien.Pose([r * math.cos(a), r * math.sin(a), zc], euler2quat(0, 0, a)),
-                      (wall / 2, seg / 2, hz)))
-    if handle is not None:
-        (z0, z1), xb, t, w = handle["z"], handle["x"], handle["t"], handle["w"]
-        x0, x1 = radius - wall / 2, xb + t
-        for z in (z0 - t / 2, z1 + t / 2):
-            parts.append(("box", sapien.Pose([(x0 + x1) / 2, 0, z]), ((x1 - x0) / 2, w, t / 2)))
-        parts.append(("box", sapien.Pose([xb + t / 2, 0, (z0 + z1) / 2]), (t / 2, w, (z1 - z0) / 2)))
-    return parts
-
-
-def add_parts(builder, parts, rgb, physx_material=None, density: float = 1000.0, handle_rgb=None, n_body: int = 0,
-              **shape_kw):
-    """Add ``mug_parts``-style primitives [(kind, pose, size)] (kind box / cylinder / capsule / sphere) to an
-    ActorBuilder, collision + visual, colour ``rgb``; parts from index n_body on get ``handle_rgb``. ``shape_kw``
-    (e.g. patch_radius) goes to every collision shape."""
-    for i, (kind, pose, size) in enumerate(parts):
-        col = handle_rgb if (handle_rgb is not None and n_body and i >= n_body) else rgb
-        vis = sapien.render.RenderMaterial(base_color=[*col, 1.0])
-        if kind == "box":
-            builder.add_box_collision(pose, size, material=physx_material, density=density, **shape_kw)
-            builder.add_box_visual(pose, size, material=vis)
-        elif kind == "cylinder":
-            builder.add_cylinder_collision(pose, size[0], size[1], material=physx_material, density=density, **shape_kw)
-            builder.add_cylinder_visual(pose, size[0], size[1], material=vis)
-        elif kind == "capsule":
-            builder.add_capsule_collision(pose, size[0], size[1], material=physx_material, density=density, **shape_kw)
-            builder.add_capsule_visual(pose, size[0], size[1], material=vis)
-        elif kind == "sphere":
-            builder.add_sphere_collision(pose, size[0], material=physx_material, density=density, **shape_kw)
-            builder.add_sphere_visual(pose, size[0], material=vis)
-        else:
-            raise ValueError(f"unknown primitive {kind!r}")
-
-
-def parts_volume(parts) -> float:
-    """Total volume (m^3) of ``mug_parts``-style primitives (overlaps counted twice), for densities from masses."""
-    v = 0.0
-    for kind, _, size in parts:
-        if kind == "box":
-            v += 8 * float(np.prod(size))
-        elif kind == "cylinder":
-            v += math.pi * size[0] ** 2 * 2 * size[1]
-        elif kind == "capsule":
-            v += math.pi * size[0] ** 2 * 2 * size[1] + 4 / 3 * math.pi * size[0] ** 3
-        elif kind == "sphere":
-            v += 4 / 3 * math.pi * size[0] ** 3
-    return v
-
+__all__ = ["MugTreeEnv"]
 
 # ---------------------------------------------------------------------------------------------------------------
 # MugTree-v1
@@ -347,6 +101,14 @@ class MugTreeEnv(RealRobotTaskEnv):
     - the mug is off the table (its lowest collision point > 1 cm up) and at rest (< 2 cm/s, < 0.5 rad/s); and
     - NothingGrasped: the gripper does not hold the mug.
     """
+
+    GROUP = "real-robot"
+    SHORT_NAME = "mug-tree"
+    PAPER_ORDER = 7
+    PAPER = {"imagine": {10: 80.0}}
+    # the released mug swings on the branch: hold, then wait (at most 60 more steps) until it rests
+    EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, hold_steps=40, settle_max_steps=60,
+                                      settle_rest=(_REST_LIN, _REST_ANG))
 
     INSTRUCTIONS = (
         "hang the mug on the mug tree",
@@ -643,10 +405,3 @@ class MugTreeEnv(RealRobotTaskEnv):
         """3 cm up and down, and 3 cm either way along the handle's direction (out of the opening)."""
         x = self.object_goal_pose().to_transformation_matrix()[0, :3, 0].cpu().numpy()
         return [np.array([0, 0, 0.03]), np.array([0, 0, -0.03]), 0.03 * x, -0.03 * x]
-
-
-@register_expert("MugTree-v1")
-def solve_mug_tree(env, seed: Optional[int] = None, cfg=None):
-    """Expert of MugTree-v1: :func:`solve_real_robot` with the grasp twin tried where the planned one's pre-pick cannot
-    be planned, and up to 60 more steps for the mug swinging on its branch to come to rest."""
-    return solve_real_robot(env, seed, cfg, grasp_twins=True, settle=60, rest=(_REST_LIN, _REST_ANG))

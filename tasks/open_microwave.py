@@ -3,7 +3,6 @@ task: P_a = the frame, P_b = the door with its handle)."""
 
 from __future__ import annotations
 
-from typing import Optional
 
 import numpy as np
 import sapien
@@ -13,8 +12,7 @@ from transforms3d.euler import euler2quat
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
-from ms_imagine.experts import EXPERT_CONFIGS, register_expert
-from ms_imagine.planning import ExecConfig
+from ms_imagine.execution.config import ExecConfig
 
 from .base import ImagineTaskEnv, pick_and_place, tcp_pose_from_axes, yaw_quat
 
@@ -69,7 +67,7 @@ class OpenMicrowaveEnv(ImagineTaskEnv):
     (28 x 23 x 1.5 cm, with a 15.5 cm vertical handle bar 6 cm in front of it at its free edge) on a vertical
     revolute hinge (0 - 110 deg, damped). P_b is the door link (with its handle), P_a the frame. The pick key-frame
     grasps the upper end of the handle bar top-down, fingers closing along the door's normal; the place key-frame
-    is the door's pose relative to the frame, opened to 80 deg, reached along the hinge arc (PLACE_MOTION "screw").
+    is the door's pose relative to the frame, opened to 80 deg, reached along the hinge arc (EXEC_CONFIG.place_motion "screw").
 
     **Randomizations:**
     - The microwave faces the robot within +-15 deg of yaw, its centre at (26, 10) cm jittered by +-3 cm (x) and
@@ -80,6 +78,13 @@ class OpenMicrowaveEnv(ImagineTaskEnv):
     - The door's hinge angle exceeds 60 deg (released or not).
     """
 
+    GROUP = "articulated"
+    SHORT_NAME = "open-microwave"
+    PAPER_ORDER = 11
+    PAPER = {"imagine": {10: 69.33}, "expert": 90.66}
+    # no lift: the handle is held on its hinge; the place follows the hinge arc; the door is not attached to the hand
+    EXEC_CONFIG = ExecConfig(lift_height=0.0, attach="none", place_motion="screw")
+
     INSTRUCTIONS = (
         "open the microwave",
         "open the microwave door",
@@ -88,7 +93,6 @@ class OpenMicrowaveEnv(ImagineTaskEnv):
     )
     KEYFRAMES = pick_and_place("grasp the handle of the microwave door", None, "open the microwave door")
     REQUIRE_RELEASE = False
-    PLACE_MOTION = "screw"
     SUCCESS_ANGLE = float(_SUCCESS_ANGLE)
     GOAL_ANGLE = float(_GOAL_ANGLE)
 
@@ -194,16 +198,3 @@ class OpenMicrowaveEnv(ImagineTaskEnv):
 
     def _extra_metrics(self):
         return {"door_angle": self.door_angle().clone()}
-
-
-def solve_open_microwave(env, seed: Optional[int] = None, cfg: Optional[ExecConfig] = None):
-    """Reset with ``seed``; grasp the handle, then follow the hinge arc to the goal angle (ms_imagine.eval.agents)."""
-    from ms_imagine.eval.agents import expert_cycles
-
-    env.reset(seed=seed)
-    return expert_cycles(env, cfg or EXPERT_CONFIGS.get("OpenMicrowave-v1"))
-
-
-register_expert("OpenMicrowave-v1")(solve_open_microwave)
-# no lift: the handle is held on its hinge; the door is not modelled as a box attached to the hand
-EXPERT_CONFIGS["OpenMicrowave-v1"] = ExecConfig(lift_height=0.0, attach_object=False)

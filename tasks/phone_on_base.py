@@ -64,6 +64,11 @@ class PhoneOnBaseEnv(ImagineTaskEnv):
     - NothingGrasped: the gripper does not hold the phone.
     """
 
+    GROUP = "rlbench"
+    SHORT_NAME = "phone-on-base"
+    PAPER_ORDER = 0
+    PAPER = {"imagine": {1: 4.00, 5: 78.67, 10: 90.67}, "expert": 98.67}
+
     INSTRUCTIONS = (
         "put the phone on the base",
         "put the phone on the stand",

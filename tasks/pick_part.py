@@ -24,7 +24,10 @@ from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
+from ms_imagine.execution.config import ExecConfig
+
 from .base import ImagineTaskEnv, Keyframe, collision_mesh, yaw_quat
+from .shapes import add_parts, parts_volume
 
 __all__ = ["PickPartEnv", "OBJECTS", "VARIATIONS", "PART_PHRASES"]
 
@@ -306,6 +309,13 @@ class PickPartEnv(ImagineTaskEnv):
       part's).
     """
 
+    GROUP = "ablation"
+    SHORT_NAME = "pick-part"
+    PAPER_ORDER = 6
+    PAPER = {}
+    # a 10 cm lift is the success threshold; a grasp the wrist cannot reach is tried as its 180-degree twin
+    EXEC_CONFIG = ExecConfig(lift_height=0.15, grasp_twins=True)
+
     INSTRUCTIONS = (
         "grasp the {object} by {part}",
         "pick up the {object} by {part}",
@@ -324,9 +334,9 @@ class PickPartEnv(ImagineTaskEnv):
         self.objects: list[Actor] = []
         for k, (name, spec) in enumerate(OBJECTS.items()):
             b = self.scene.create_actor_builder()
-            vol = sum(_prim_volume(p) for p in spec.prims)
-            for prim in spec.prims:
-                _add_prim(b, prim, mat, spec.mass / vol)
+            parts = [(p.kind, sapien.Pose(p=list(p.p), q=euler2quat(*p.rpy)), p.size, p.rgb) for p in spec.prims]
+            add_parts(b, parts, None, mat, spec.mass / parts_volume(parts), patch_radius=_PATCH_RADIUS,
+                      min_patch_radius=_PATCH_RADIUS / 2)
             b.initial_pose = sapien.Pose([_PARK[0] + _PARK_STEP * k, _PARK[1], 1.0])
             self.objects.append(b.build(name=name))
         # resting heights (origin above the table) per object and orientation, from the collision shapes
@@ -473,37 +483,3 @@ class PickPartEnv(ImagineTaskEnv):
         in_part = self.tcp_in_part()
         return dict(success=grasped & lifted & in_part, grasped=grasped, lifted=lifted, tcp_in_part=in_part,
                     variation=self.variation.clone())
-
-
-# ---------------------------------------------------------------------------------------------------------------
-
-
-def _prim_volume(p: _Prim) -> float:
-    if p.kind == "box":
-        return 8 * float(np.prod(p.size))
-    if p.kind == "sphere":
-        return 4 / 3 * math.pi * p.size[0] ** 3
-    r, hl = p.size
-    if p.kind == "cylinder":
-        return math.pi * r * r * 2 * hl
-    return math.pi * r * r * 2 * hl + 4 / 3 * math.pi * r**3  # capsule
-
-
-def _add_prim(b, p: _Prim, mat, density: float):
-    pose = sapien.Pose(p=list(p.p), q=euler2quat(*p.rpy))
-    vis = sapien.render.RenderMaterial(base_color=[*p.rgb, 1.0])
-    kw = dict(material=mat, density=density, patch_radius=_PATCH_RADIUS, min_patch_radius=_PATCH_RADIUS / 2)
-    if p.kind == "box":
-        b.add_box_collision(pose, p.size, **kw)
-        b.add_box_visual(pose, p.size, material=vis)
-    elif p.kind == "capsule":
-        b.add_capsule_collision(pose, p.size[0], p.size[1], **kw)
-        b.add_capsule_visual(pose, p.size[0], p.size[1], material=vis)
-    elif p.kind == "cylinder":
-        b.add_cylinder_collision(pose, p.size[0], p.size[1], **kw)
-        b.add_cylinder_visual(pose, p.size[0], p.size[1], material=vis)
-    elif p.kind == "sphere":
-        b.add_sphere_collision(pose, p.size[0], **kw)
-        b.add_sphere_visual(pose, p.size[0], material=vis)
-    else:
-        raise ValueError(f"unknown primitive {p.kind!r}")

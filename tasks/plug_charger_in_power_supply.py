@@ -10,6 +10,8 @@ from transforms3d.euler import euler2quat
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from ms_imagine.execution.config import ExecConfig
+
 from .base import ImagineTaskEnv, detected, local_to_world, pick_and_place, points_in_box, world_points, yaw_quat
 
 # Geometry (m). Power-supply frame = RLBench's task base (table top, z up); the wall faces -x, the robot side.
@@ -76,8 +78,8 @@ class PlugChargerInPowerSupplyEnv(ImagineTaskEnv):
     14.8 x 14.8 x 1.8 cm faceplate; two square holes 2.5 cm apart, 5 cm deep, open in a dark insert 21.9 cm above
     the table. The charger (7 g) is a 2.5 x 5 x 5 cm body, a 2 x 4 x 4 cm neck and two 7 x 7 mm prongs 4 cm long,
     2.5 cm apart. The holes are 7.5 mm square, 0.25 mm clearance each side, as in RLBench, not enlarged: the shared
-    key-frame executor with straight-line insertion (ms_imagine.planning, ``ExecConfig.straight_lines``, the
-    EXPERT_CONFIGS entry that the expert and the learned agents run) plugs it in 50 of 50 seeds at 0.25 mm (seeds
+    key-frame executor with straight-line insertion (ms_imagine.execution, ``ExecConfig.straight_lines``, the
+    task's EXEC_CONFIG, which the expert and the learned agents run) plugs it in 50 of 50 seeds at 0.25 mm (seeds
     0-49). ``hole_clearance`` (m, each side) widens the holes for executions with less precise motions: mplib's
     screw-motion push (``straight_lines=False``) drifts a few mm and succeeded in 4 of 10 seeds at 0.25 mm, 27 of 30
     at 1.25 mm. Holes are cut in a solid insert instead of RLBench's 0.5 mm-walled tubes.
@@ -96,6 +98,13 @@ class PlugChargerInPowerSupplyEnv(ImagineTaskEnv):
       0.9 - 2.9 cm into its own hole, and
     - NothingGrasped: the gripper does not hold the charger (as in RLBench).
     """
+
+    GROUP = "rlbench"
+    SHORT_NAME = "plug-charger"
+    PAPER_ORDER = 4
+    PAPER = {"imagine": {1: 0.0, 5: 24.00, 10: 26.67}, "expert": 72.0}
+    # an insertion into a socket: straight-line execution, the attached box grown 1 cm, the place line at half speed
+    EXEC_CONFIG = ExecConfig(straight_lines=True, attach_margin=0.01, place_slow=2.0)
 
     INSTRUCTIONS = (
         "plug charger in power supply",

@@ -1,10 +1,9 @@
 """PlugFlower-v1: pick up the flower lying on the table and plug it, stem first, into the mug (the paper's real-robot
-Plug-Flower task). The workspace, cameras and robot are those of the real-robot setups (tasks/mug_tree.py)."""
+Plug-Flower task). The workspace, cameras and robot are those of the real-robot setups (tasks/real_robot.py)."""
 
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import numpy as np
 import sapien
@@ -16,20 +15,11 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
-from ms_imagine.experts import register_expert
+from .base import detected, frame_points, pick_and_place, sample_actor_points, tcp_pose_from_axes, yaw_quat
+from .real_robot import RealRobotTaskEnv, object_half_xy, placement_half_xy
+from .shapes import add_parts, mug_parts
 
-from .base import detected, pick_and_place, sample_actor_points, tcp_pose_from_axes, yaw_quat
-from .mug_tree import (
-    RealRobotTaskEnv,
-    add_parts,
-    frame_points,
-    mug_parts,
-    object_half_xy,
-    placement_half_xy,
-    solve_real_robot,
-)
-
-__all__ = ["PlugFlowerEnv", "solve_plug_flower"]
+__all__ = ["PlugFlowerEnv"]
 
 # Flower frame: origin at the centre of the stem's lower end cap, z along the stem toward the bloom.
 _STEM_R, _STEM_LEN = 0.003, 0.275  # m: capsule d 0.6 cm, axis 27.5 cm from end-cap centre to the bloom's centre (28 cm)
@@ -61,7 +51,7 @@ class PlugFlowerEnv(RealRobotTaskEnv):
     a top-down grasp across the stem 19 cm from its lower end; preplace with the flower upright, its lower end 13 cm
     above its resting place (3.3 cm above the rim); place lowers it into the mug to 1 cm above the floor, where the
     gripper opens (the flower then leans against the rim). Three fixed cameras (front, left, right), the Panda in place
-    of the paper's UR5 + Robotiq-85 (see tasks/mug_tree.py, RealRobotTaskEnv).
+    of the paper's UR5 + Robotiq-85 (see tasks/real_robot.py).
 
     **Randomizations:**
     - The flower lies on the table with its stem within +-30 deg (uniform) of world x, the bloom toward +x or -x
@@ -78,6 +68,11 @@ class PlugFlowerEnv(RealRobotTaskEnv):
       its floor, not held above it); and
     - NothingGrasped: the gripper does not hold the flower.
     """
+
+    GROUP = "real-robot"
+    SHORT_NAME = "plug-flower"
+    PAPER_ORDER = 8
+    PAPER = {"imagine": {10: 93.3}}
 
     INSTRUCTIONS = (
         "plug the flower into the mug",
@@ -202,10 +197,3 @@ class PlugFlowerEnv(RealRobotTaskEnv):
         """3 cm up (held above the floor) and 3 cm down (through it). Sideways, 3 cm still leaves the stem inside
         the 7 cm bore, which is a success."""
         return [np.array([0, 0, 0.03]), np.array([0, 0, -0.03])]
-
-
-@register_expert("PlugFlower-v1")
-def solve_plug_flower(env, seed: Optional[int] = None, cfg=None):
-    """Expert of PlugFlower-v1: the real-robot key-frame expert (tasks/mug_tree.py, solve_real_robot), the grasp's
-    twin tried where the planned one's pre-pick cannot be planned."""
-    return solve_real_robot(env, seed, cfg, grasp_twins=True)

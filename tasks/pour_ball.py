@@ -1,10 +1,10 @@
 """PourBall-v1: pick up the small cup with a ball in it and pour the ball into the big cup (the paper's real-robot
-Pour-Ball task). The workspace, cameras and robot are those of the real-robot setups (tasks/mug_tree.py)."""
+Pour-Ball task). The workspace, cameras and robot are those of the real-robot setups (tasks/real_robot.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Optional
 
 import numpy as np
 import sapien
@@ -15,21 +15,11 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
-from ms_imagine.experts import register_expert
+from .base import detected, frame_points, pick_and_place, sample_actor_points, tcp_pose_from_axes, yaw_quat
+from .real_robot import RealRobotTaskEnv, object_half_xy, placement_half_xy
+from .shapes import add_parts, mug_parts, parts_volume
 
-from .base import detected, pick_and_place, sample_actor_points, tcp_pose_from_axes, yaw_quat
-from .mug_tree import (
-    RealRobotTaskEnv,
-    add_parts,
-    frame_points,
-    mug_parts,
-    object_half_xy,
-    parts_volume,
-    placement_half_xy,
-    solve_real_robot,
-)
-
-__all__ = ["PourBallEnv", "solve_pour_ball"]
+__all__ = ["PourBallEnv"]
 
 # Cup frames: bottom centre, z up.
 _SMALL_R, _SMALL_H, _SMALL_WALL, _SMALL_FLOOR = 0.03, 0.07, 0.004, 0.005  # d 6 x 7 cm
@@ -61,7 +51,7 @@ class PourBallEnv(RealRobotTaskEnv):
     big cup's rim and its mouth over the big cup's centre; place tilts it 125 deg about the gripper's approach axis
     through its mouth, so the ball rolls out over the lip and falls into the big cup (physics, no teleporting). The
     gripper keeps holding the small cup (``ExecConfig(release=False)``). Three fixed cameras (front, left, right),
-    the Panda in place of the paper's UR5 + Robotiq-85 (see tasks/mug_tree.py, RealRobotTaskEnv).
+    the Panda in place of the paper's UR5 + Robotiq-85 (see tasks/real_robot.py).
 
     Roles: P_a is the big cup, P_b the small cup. The ball, mostly hidden inside the small cup, is in neither role
     (it has its own segmentation id): it is what the task moves by pouring, not by a rigid placement.
@@ -81,6 +71,13 @@ class PourBallEnv(RealRobotTaskEnv):
     ``object_goal_pose()`` pours nothing, so ``success_goal_state()`` names the ball and its resting pose for the
     tests.
     """
+
+    GROUP = "real-robot"
+    SHORT_NAME = "pour-ball"
+    PAPER_ORDER = 9
+    PAPER = {"imagine": {10: 93.3}}
+    # pour: keep holding the cup at the place key-frame, and let the ball settle
+    EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, release=False, hold_steps=30)
 
     INSTRUCTIONS = (
         "pour the ball into the big cup",
@@ -235,12 +232,3 @@ class PourBallEnv(RealRobotTaskEnv):
         rel = (self.small_cup.pose.inv() * self.ball.pose).p  # the ball in the small cup's frame
         in_small = (rel[:, :2].norm(dim=-1) <= _SMALL_R) & (rel[:, 2] >= 0) & (rel[:, 2] <= _SMALL_H)
         return {"ball_in_big_cup": self.ball_in_big_cup(), "ball_in_small_cup": in_small}
-
-
-@register_expert("PourBall-v1")
-def solve_pour_ball(env, seed: Optional[int] = None, cfg=None):
-    """Expert of PourBall-v1: the real-robot key-frame expert (tasks/mug_tree.py, solve_real_robot) with the
-    gripper kept closed at the place key-frame (ms_imagine.experts.EXPERT_CONFIGS["PourBall-v1"]: release=False,
-    then held still while the ball settles); the grasp's twin is tried where the planned one's pre-pick cannot be
-    planned (the tilt's sense follows the actual grasp)."""
-    return solve_real_robot(env, seed, cfg, grasp_twins=True)

@@ -11,6 +11,8 @@ from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from ms_imagine.execution.config import ExecConfig
+
 from .base import ImagineTaskEnv, detected, local_to_world, pick_and_place, points_in_box, world_points, yaw_quat
 
 # Geometry (m). Knife frame: centre of the handle-blade junction, x toward the blade tip, y across, z through the
@@ -117,6 +119,14 @@ class PutKnifeInKnifeBlockEnv(ImagineTaskEnv):
     - NothingGrasped: the gripper has let go of the knife (RLBench's ordered ConditionSet; here both are checked
       at the same step, which is equivalent for a knife resting in a slot).
     """
+
+    GROUP = "rlbench"
+    SHORT_NAME = "insert-knife"
+    PAPER_ORDER = 5
+    PAPER = {"imagine": {1: 0.0, 5: 38.67, 10: 42.67}, "expert": 90.6}
+    # an insertion into a slot: straight-line execution, the attached box grown 1 cm for the arm's lag at the end of
+    # the 22 cm knife, the place line at half speed
+    EXEC_CONFIG = ExecConfig(lift_height=0.15, straight_lines=True, attach_margin=0.01, place_slow=2.0)
 
     INSTRUCTIONS = (
         "put the knife in the knife block",

@@ -14,6 +14,8 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.pose import Pose
 
+from ms_imagine.execution.config import ExecConfig
+
 from .base import (
     ImagineTaskEnv,
     detected,
@@ -144,6 +146,14 @@ class PutPlateInColoredDishRackEnv(ImagineTaskEnv):
       starts at the rails' top, 1 cm above the table, so a plate held 3 cm above its resting place is not counted), and
     - NothingGrasped: the gripper does not hold the plate (RLBench orders the two; both must hold at the end).
     """
+
+    GROUP = "rlbench"
+    SHORT_NAME = "put-plate"
+    PAPER_ORDER = 2
+    PAPER = {"imagine": {1: 1.33, 5: 0.0, 10: 34.67}, "expert": 74.6}
+    # RLBench's lift; the held plate is carried over the rack (ExecConfig.carry_height), with 8 mm of obstacle
+    # clearance for the arm's tracking lag at speed
+    EXEC_CONFIG = ExecConfig(lift_height=0.15, carry_height=0.42, obstacle_radius=0.008)
 
     INSTRUCTIONS = (
         "put the plate between the {colour} pillars of the dish rack",

@@ -12,6 +12,8 @@ from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from ms_imagine.execution.config import ExecConfig
+
 from .base import (
     ImagineTaskEnv,
     detected,
@@ -103,6 +105,13 @@ class PutToiletRollOnStandEnv(ImagineTaskEnv):
       along the spindle stays a success, as it is still threaded on it.
     - NothingGrasped: the gripper does not hold the roll.
     """
+
+    GROUP = "rlbench"
+    SHORT_NAME = "put-roll"
+    PAPER_ORDER = 3
+    PAPER = {"imagine": {1: 2.78, 5: 1.39, 10: 23.61}, "expert": 56.0}
+    # RLBench's lift; the held roll is carried over the stand, with 8 mm of obstacle clearance (as put-plate)
+    EXEC_CONFIG = ExecConfig(lift_height=0.075, carry_height=0.40, obstacle_radius=0.008)
 
     INSTRUCTIONS = (
         "put toilet roll on stand",

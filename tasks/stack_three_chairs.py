@@ -3,7 +3,6 @@ long-horizon task: two pick-place cycles)."""
 
 from __future__ import annotations
 
-from typing import Optional
 
 import numpy as np
 import sapien
@@ -12,8 +11,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
-from ms_imagine.experts import EXPERT_CONFIGS, register_expert
-from ms_imagine.planning import ExecConfig
+from ms_imagine.execution.config import ExecConfig
 
 from .base import ImagineTaskEnv, local_to_world, pick_and_place, tcp_pose_from_axes, yaw_quat
 
@@ -82,6 +80,13 @@ class StackThreeChairsEnv(ImagineTaskEnv):
       the chair above is within (2, 1.2, 0.5) cm (x, y, z) of its stacked pose and within 0.15 rad of its orientation,
       and not grasped. ``success``: both.
     """
+
+    GROUP = "long-horizon"
+    SHORT_NAME = "stack-three-chairs"
+    PAPER_ORDER = 10
+    PAPER = {"imagine": {10: 48.05}, "expert": 88.0, "stages": {"cycle1_success": 70.66, "cycle2_success": 68.00}}
+    # the hanging chair is carried 20 cm above the stack's top (mplib 0.1.1's attached box does not collide)
+    EXEC_CONFIG = ExecConfig(carry_height=0.40, obstacle_radius=0.006)
 
     INSTRUCTIONS = (
         "stack the chairs in red, green, blue order",
@@ -177,16 +182,3 @@ class StackThreeChairsEnv(ImagineTaskEnv):
         """3 cm up, and 3 cm along the chair below's x (onto its legs) and y (onto its seat edge)."""
         R = self.chairs[self.cycle].pose.to_transformation_matrix()[0, :3, :3].cpu().numpy()
         return [np.array([0, 0, 0.03]), 0.03 * R[:, 0], -0.03 * R[:, 0], 0.03 * R[:, 1]]
-
-
-def solve_stack_chairs(env, seed: Optional[int] = None, cfg: Optional[ExecConfig] = None):
-    """Reset with ``seed`` and run the ground-truth key-frames cycle after cycle (ms_imagine.eval.agents)."""
-    from ms_imagine.eval.agents import expert_cycles
-
-    env.reset(seed=seed)
-    return expert_cycles(env, cfg or EXPERT_CONFIGS.get("StackThreeChairs-v1"))
-
-
-register_expert("StackThreeChairs-v1")(solve_stack_chairs)
-# the hanging chair is carried 20 cm above the stack's top (mplib 0.1.1's attached box does not collide)
-EXPERT_CONFIGS["StackThreeChairs-v1"] = ExecConfig(carry_height=0.40, obstacle_radius=0.006)

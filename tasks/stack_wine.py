@@ -75,6 +75,11 @@ class StackWineEnv(ImagineTaskEnv):
       bottle, which a bottle 3 cm beside the slot would still touch. No NothingGrasped (as in RLBench).
     """
 
+    GROUP = "rlbench"
+    SHORT_NAME = "stack-wine"
+    PAPER_ORDER = 1
+    PAPER = {"imagine": {1: 2.67, 5: 97.33, 10: 97.33}, "expert": 100.0}
+
     INSTRUCTIONS = (
         "stack the wine bottle at the {slot} slot",
         "slide the bottle onto the wine rack at the {slot} slot",

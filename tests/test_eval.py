@@ -17,8 +17,8 @@ def _args(tmp_path, **kw):
     return R.Args(**base)
 
 
-# the charger: the evaluation loop's agents run EXPERT_CONFIGS' straight-line insertion, as the expert does
-@pytest.mark.parametrize("env_id", ["PhoneOnBase-v1", "StackWine-v1", "PlugChargerInPowerSupply-v1"])
+# (every task's eval expert against its demo expert: tests/test_execution.py)
+@pytest.mark.parametrize("env_id", ["PhoneOnBase-v1"])
 def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     assert R.main(_args(tmp_path, env_id=env_id)) == 0
     data = json.loads((tmp_path / "out.json").read_text())
@@ -37,7 +37,7 @@ def test_planner_failure_is_counted_not_raised(tmp_path, monkeypatch):
     """A key-frame that cannot be planned fails that episode; an exception in the agent fails the next one;
     the evaluation goes on and writes both."""
     from ms_imagine.eval import agents
-    from ms_imagine.planning import ExecResult
+    from ms_imagine.execution.config import ExecResult
 
     calls = {"n": 0}
 
@@ -47,7 +47,7 @@ def test_planner_failure_is_counted_not_raised(tmp_path, monkeypatch):
             return ExecResult(success=False, failed_stage="pick: no IK solution")
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(agents, "execute_keyframes", flaky)
+    monkeypatch.setattr(agents, "expert_episode", flaky)
     assert R.main(_args(tmp_path, env_id="PhoneOnBase-v1", num_episodes=2)) == 0
     data = json.loads((tmp_path / "out.json").read_text())
     a, b = data["episodes"]
@@ -96,6 +96,7 @@ def test_imagine_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(m
     import numpy as np
 
     from ms_imagine.eval import agents
+    from ms_imagine.execution.executor import KeyframeExecutor, to_sapien
     from ms_imagine.geometry import pose_to_matrix
 
     env = gym.make("PhoneOnBase-v1", obs_mode="none", control_mode="pd_joint_pos", camera_size=48)
@@ -115,13 +116,13 @@ def test_imagine_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(m
             return SimpleNamespace(pose=truth(stage), extra={"alternatives": []})
 
     tried = []
-    pick = agents.KeyframeExecutor.pick
+    pick = KeyframeExecutor.pick
 
     def spy(self, pose):
-        tried.append(float(agents._sp(pose).p[0]))
+        tried.append(float(to_sapien(pose).p[0]))
         return pick(self, pose)
 
-    monkeypatch.setattr(agents.KeyframeExecutor, "pick", spy)
+    monkeypatch.setattr(KeyframeExecutor, "pick", spy)
     res = agents.ImagineAgent(TwoGrasps(), candidates=2).run_episode(env)
     env.close()
     assert len(tried) == 2 and tried[0] > tried[1] + 1.9

@@ -1,4 +1,4 @@
-"""ms_imagine.planning: the planner's collision world is consistent (arm links, attached object, obstacle points)."""
+"""ms_imagine.execution: the planner's collision world is consistent (arm links, attached object, obstacle points)."""
 
 import gymnasium as gym
 import numpy as np
@@ -6,7 +6,8 @@ import pytest
 import sapien
 
 import ms_imagine.tasks  # noqa: F401 - registers the envs
-from ms_imagine.planning import ExecConfig, KeyframeExecutor
+from ms_imagine.execution.config import ExecConfig
+from ms_imagine.execution.executor import KeyframeExecutor
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +20,7 @@ def executor():
 
 def _collisions(ex: KeyframeExecutor, world_points: np.ndarray, attach: bool) -> set:
     ex.obstacles = world_points
-    ex._set_obstacles(include_moved=False)
+    ex.set_obstacles(include_moved=False)
     pl = ex.solver.planner
     hits = pl.check_for_env_collision(qpos=ex.solver._qpos(), with_point_cloud=True, use_attach=attach)
     return {c.link_name1 for c in hits} | {c.link_name2 for c in hits}
@@ -63,7 +64,7 @@ def test_goals_are_world_poses(executor):
 def test_a_path_toppra_cannot_time_is_a_planning_failure_not_an_error():
     """mplib raises RuntimeError("Fail to parameterize path") when toppra fails on a near-degenerate path; the
     executor sees a failed plan (and tries again or another pose); any other error still raises."""
-    from ms_imagine.planning import _plan_or_failure
+    from ms_imagine.execution.backend import plan_or_failure
 
     def untimable(*a, **k):
         raise RuntimeError("Fail to parameterize path")
@@ -71,22 +72,22 @@ def test_a_path_toppra_cannot_time_is_a_planning_failure_not_an_error():
     def broken(*a, **k):
         raise RuntimeError("something else")
 
-    assert _plan_or_failure(untimable)["status"] != "Success"
-    assert _plan_or_failure(lambda x: {"status": "Success", "x": x}, 3) == {"status": "Success", "x": 3}
+    assert plan_or_failure(untimable)["status"] != "Success"
+    assert plan_or_failure(lambda x: {"status": "Success", "x": x}, 3) == {"status": "Success", "x": 3}
     with pytest.raises(RuntimeError, match="something else"):
-        _plan_or_failure(broken)
+        plan_or_failure(broken)
 
 
 def test_seeded_planning_repeats_and_seeds_differ(executor):
     """Around a wall of obstacle points, RRTConnect to an IK goal (random restarts) gives the same path for the same
     solver seed and other paths for other seeds: the planner's randomness is there, and seeding controls it (mplib
-    0.1.1 exposes no seed; see ms_imagine.planning.seed_planning_rngs)."""
+    0.1.1 exposes no seed; see ms_imagine.execution.backend.seed_planning_rngs)."""
     ex = executor
     tcp = ex.base.agent.tcp.pose.sp
     goal = sapien.Pose([0, -0.3, 0]) * tcp
     gx, gz = np.meshgrid(np.linspace(tcp.p[0] - 0.3, tcp.p[0] + 0.3, 40), np.linspace(0.0, tcp.p[2] + 0.15, 30))
     ex.obstacles = np.stack([gx.ravel(), np.full(gx.size, tcp.p[1] - 0.15), gz.ravel()], 1)
-    ex._set_obstacles(include_moved=False)
+    ex.set_obstacles(include_moved=False)
 
     def path(seed):
         ex.solver._seed, ex.solver._draws = seed, 0
@@ -109,11 +110,10 @@ def test_a_straight_move_falls_back_to_a_chained_ik_line(monkeypatch):
         ex = KeyframeExecutor(env, ExecConfig())
         up = sapien.Pose([0.02, 0, 0.04]) * ex.base.agent.tcp.pose.sp
         monkeypatch.setattr(ex.solver, "plan_screw", lambda *a, **k: None)
-        assert ex._move("test", up, collide=False, linear_only=True)
-        assert ex.failed_stage is None
+        assert ex._move(up, collide=False, linear_only=True)
         ep, _ = ex.solver.end_error({"position": ex.solver._qpos()[None, :7]}, up)
         assert ep < 0.005
         monkeypatch.setattr(ex.solver, "plan_line", lambda *a, **k: None)
-        assert not ex._move("test", up, collide=False, linear_only=True) and ex.failed_stage == "test"
+        assert not ex._move(up, collide=False, linear_only=True)
     finally:
         env.close()

@@ -201,24 +201,6 @@ def test_open_microwave_threshold():
         e.close()
 
 
-def test_expert_solves_fixed_seed(env):
-    """The expert solves seed 0, or else seed 1. Planning is seeded (one seed plans the same in every run here), but
-    a seed's outcome rests on floating point that another CPU may round otherwise, and the expert fails 0-4% of seeds
-    (BENCHMARKS.md); two seeds make a false alarm rare (p^2), while a broken expert still fails both."""
-    from ms_imagine.experts import get_expert
-
-    eid = env.unwrapped.spec.id
-    tries = []
-    for seed in (0, 1):
-        res = get_expert(eid)(env, seed=seed)
-        tries.append(f"seed {seed}: {res.message or 'not a success'} {res.info}")
-        if res.failed_stage is None and res.success:
-            break
-    assert res.failed_stage is None and res.success, "; ".join(tries)
-    steps = [res.keyframe_steps[k.key] for k in env.unwrapped.keyframes(0)]
-    assert all(a < b for a, b in zip(steps, steps[1:])) and steps[-1] <= res.elapsed_steps
-
-
 def test_imagine_agent_runs_every_cycle_with_oracle_policy(env):
     """Multi-cycle / screw-place tasks through ImagineAgent with a policy that answers the ground truth: the agent
     re-observes at the start of each cycle, asks for each cycle's pick and place key-frames with that cycle's
@@ -229,7 +211,7 @@ def test_imagine_agent_runs_every_cycle_with_oracle_policy(env):
     from ms_imagine.geometry import pose_to_matrix
 
     base = env.unwrapped
-    if base.num_cycles == 1 and base.PLACE_MOTION == "transport":
+    if base.num_cycles == 1 and base.EXEC_CONFIG.place_motion == "transport":
         pytest.skip("single-cycle transport task: covered by tests/test_eval.py")
     asked = []
 

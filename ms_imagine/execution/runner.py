@@ -1,0 +1,156 @@
+"""Episode runners: one function executes any task's key-frames, for the expert and for learned agents alike.
+
+    result = run_keyframes(env, decide)     # env reset; decide(k) -> (pick, preplace, place) for cycle k
+    result = expert_episode(env)            # decide = the task's ground-truth key-frame poses
+    result = solve_expert(env, seed)        # reset with seed, then expert_episode (what demos record)
+
+``run_keyframes`` runs every pick-place cycle of the task (``base.num_cycles``; one for most tasks). For cycle k it
+calls ``base.set_cycle(k)``, asks ``decide(k)`` (which may observe the scene: it runs right before the cycle is
+planned), builds a fresh executor around the cycle's placement and runs pick, then the place stage the task's
+``EXEC_CONFIG.place_motion`` names, then ``settle``. A pose may be a pose, a callable evaluated when the arm gets
+there, or :class:`Choices` (candidates, best first): a grasp whose pre-pick or pick cannot be planned gives way to
+its 180-degree twin (``grasp_twins``) and then to the next candidate, and a preplace that cannot be planned to the
+next preplace candidate. A stage that still cannot be planned ends the episode: the result's ``failed_stage``
+names it (suffixed "_k" after cycle 0); an exception inside the planner does the same as "error: ...". Nothing
+raises for planning failures.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import sapien
+
+from .config import ExecConfig, ExecResult
+from .executor import KeyframeExecutor, StageFailed, to_sapien
+
+__all__ = ["Choices", "exec_config", "run_keyframes", "expert_decide", "expert_episode", "solve_expert"]
+
+_TWIN = sapien.Pose(q=[0.0, 0.0, 0.0, 1.0])  # 180 deg about the TCP z (the approach axis)
+
+
+class Choices:
+    """Poses to try in order (best first): one key-frame's candidates. Calling it gives the current one, so it can be
+    passed wherever the executor takes a pose or a callable; ``executed`` is the pose the executor actually ran (the
+    current candidate, or its twin)."""
+
+    def __init__(self, poses: list):
+        if not poses:
+            raise ValueError("Choices needs at least one pose")
+        self._poses = list(poses)
+        self.index = 0
+        self.executed = None
+
+    @property
+    def poses(self) -> list:
+        return self._poses
+
+    def __call__(self):
+        return self.poses[self.index]
+
+    def advance(self) -> bool:
+        """Move to the next candidate; False when there is none."""
+        if self.index + 1 >= len(self.poses):
+            return False
+        self.index += 1
+        return True
+
+
+def exec_config(env) -> ExecConfig:
+    """The execution options the task declares (``EXEC_CONFIG``); the defaults for a task that declares none."""
+    return getattr(env.unwrapped, "EXEC_CONFIG", None) or ExecConfig()
+
+
+def _as_choices(x) -> Choices:
+    return x if isinstance(x, Choices) else Choices([x])
+
+
+def _pick_first_reachable(ex: KeyframeExecutor, pick) -> None:
+    """ex.pick with each candidate (and its twin, with cfg.grasp_twins) in turn while its pre-pick or pick cannot be
+    planned: nothing is grasped then. Raises the last StageFailed when none can be."""
+    choices = _as_choices(pick)
+    while True:
+        pose = to_sapien(choices())
+        failure = None
+        for p in (pose, pose * _TWIN) if ex.cfg.grasp_twins else (pose,):
+            try:
+                ex.pick(p)
+                choices.executed = p
+                return
+            except StageFailed as f:
+                if f.stage not in ("pre_pick", "pick"):
+                    raise
+                failure = f
+        if not choices.advance():
+            raise failure
+
+
+def _place_first_reachable(ex: KeyframeExecutor, preplace, place) -> None:
+    """ex.place, trying the next preplace candidate while the preplace pose cannot be planned."""
+    choices = preplace if isinstance(preplace, Choices) else None
+    while True:
+        try:
+            return ex.place(preplace, place)
+        except StageFailed as f:
+            if f.stage != "preplace" or choices is None or not choices.advance():
+                raise
+
+
+def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> ExecResult:
+    """Run every cycle of the task on a reset env (see the module docstring). ``decide(k)`` returns (pick, preplace,
+    place) for cycle k; preplace / place may be None where the cycle has no such key-frame. ``cfg``: default the
+    task's EXEC_CONFIG. The result is the last cycle's, with every cycle's key-frame steps (named by Keyframe.key)."""
+    base = env.unwrapped
+    cfg = cfg or exec_config(env)
+    steps: dict = {}
+    res = None
+    for k in range(base.num_cycles):
+        base.set_cycle(k)
+        kinds = {kf.kind for kf in base.cycle_keyframes(k)}
+        ex = KeyframeExecutor(env, cfg)
+        failed = None
+        try:
+            pick, preplace, place = decide(k)
+            _pick_first_reachable(ex, pick)
+            if "place" in kinds:
+                if cfg.place_motion == "screw":
+                    ex.place_screw(place)
+                else:
+                    _place_first_reachable(ex, preplace, place)
+            ex.settle()
+        except StageFailed as f:
+            failed = f.stage
+        except Exception as e:  # noqa: BLE001 - a broken plan or IK must not kill a benchmark or an evaluation run
+            failed = f"error: {type(e).__name__}: {e}"
+        if failed is not None and k:
+            failed = f"{failed}_{k}"
+        res = ex.result(failed)
+        steps.update({(kind if k == 0 else f"{kind}_{k}"): v for kind, v in res.keyframe_steps.items()})
+        if failed is not None:
+            break
+    res.keyframe_steps = steps
+    return res
+
+
+def expert_decide(env) -> Callable:
+    """decide(k) of the key-frame expert: the task's ground-truth poses; preplace and place are read when the arm gets
+    there, from the grasp as it is then."""
+    base = env.unwrapped
+
+    def decide(k: int):
+        return (base.keyframe_tcp_poses()["pick"], lambda: base.keyframe_tcp_poses()["preplace"],
+                lambda: base.keyframe_tcp_poses()["place"])
+
+    return decide
+
+
+def expert_episode(env, cfg: Optional[ExecConfig] = None) -> ExecResult:
+    """The key-frame expert (the paper's upper bound) on a reset env."""
+    return run_keyframes(env, expert_decide(env), cfg)
+
+
+def solve_expert(env, seed: Optional[int] = None, cfg: Optional[ExecConfig] = None) -> ExecResult:
+    """Reset with ``seed`` and run the key-frame expert: what ``ms-imagine demos generate`` records and what
+    ``ms-imagine eval --policy expert`` runs after its own reset."""
+    env.reset(seed=seed)
+    return expert_episode(env, cfg)

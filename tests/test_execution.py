@@ -1,0 +1,134 @@
+"""The execution layer: one expert path, imports that point one way, one task registry.
+
+- For every task, `ms-imagine eval --policy expert` and `ms-imagine demos generate` run the same expert on the same
+  seed with the same result (success, key-frame steps, episode length), and the expert solves seed 0 or seed 1.
+- `import ms_imagine.policy` and the training-set reader load no simulator; tasks load no planner, agent or eval code;
+  `import ms_imagine` and `gym.make("ms_imagine:Id-v1")` register every task.
+- Each task file declares its metadata and execution config, and the lazy registration finds every task file.
+"""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from ms_imagine.tasks import ALL_TASKS
+
+SIM = ("sapien", "mani_skill", "mplib")
+
+
+def _fresh(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def _demo(env_id: str, seed: int, tmp_path) -> dict | None:
+    """The demo expert: one episode recorded by `ms-imagine demos generate`'s recorder; its json episode, or None when
+    the expert failed (generate keeps successful episodes only)."""
+    from ms_imagine.demos.generate import _record
+
+    out = tmp_path / f"demo{seed}"
+    counts = _record(env_id, [seed], 1, str(out), "trajectory", max_failures=0, quiet=True)
+    if not counts["kept"]:
+        return None
+    (ep,) = json.loads((out / "trajectory.json").read_text())["episodes"]
+    return ep
+
+
+def _eval(env_id: str, seed: int, tmp_path) -> dict:
+    from ms_imagine.eval import run as R
+
+    path = tmp_path / f"eval{seed}.json"
+    args = R.Args(env_id=env_id, policy="expert", num_episodes=1, seed=seed, camera_size=48, quiet=True, json=str(path))
+    assert R.main(args) == 0
+    (ep,) = json.loads(path.read_text())["episodes"]
+    return ep
+
+
+@pytest.mark.parametrize("env_id", ALL_TASKS)
+def test_eval_expert_and_demo_expert_agree(env_id, tmp_path):
+    """Seed 0 (and seed 1 where the expert fails seed 0: it fails a few percent of seeds, BENCHMARKS.md): the same
+    outcome, the same key-frame steps and the same number of env steps from both commands; one of the two seeds is
+    solved."""
+    from ms_imagine.eval.run import SETTLE_STEPS
+
+    for seed in (0, 1):
+        demo, ev = _demo(env_id, seed, tmp_path), _eval(env_id, seed, tmp_path)
+        assert ev["success_at_end"] == (demo is not None), (seed, ev)
+        if demo is not None:
+            assert ev["failed_stage"] is None and ev["error"] is None
+            recorded = {kf["key"]: kf["step"] for kf in demo["keyframes"]}
+            assert ev["keyframe_steps"] == recorded
+            assert ev["episode_len"] == demo["elapsed_steps"] + SETTLE_STEPS
+            return
+    pytest.fail(f"{env_id}: the expert solved neither seed 0 nor seed 1 ({ev['failed_stage']})")
+
+
+def test_policy_and_dataset_import_no_simulator():
+    out = _fresh(f"import sys, ms_imagine.policy, ms_imagine.dataset; print([m for m in {SIM!r} if m in sys.modules])")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_tasks_import_no_planner_agent_or_eval():
+    code = ("import sys, ms_imagine.tasks; print(sorted(m for m in sys.modules if m == 'mplib' or m.startswith(("
+            "'ms_imagine.eval', 'ms_imagine.demos', 'ms_imagine.policy', 'ms_imagine.execution.backend', "
+            "'ms_imagine.execution.executor', 'ms_imagine.execution.runner'))))")
+    out = _fresh(code)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_import_ms_imagine_registers_every_task_lazily():
+    code = ("import sys, gymnasium as gym, ms_imagine; "
+            f"ids = {ALL_TASKS!r}; assert all(i in gym.registry for i in ids); "
+            f"assert not any(m in sys.modules for m in {SIM!r}); "
+            "env = gym.make('StackWine-v1', obs_mode='none'); env.reset(seed=0); "
+            "from mani_skill.utils.registration import REGISTERED_ENVS; assert all(i in REGISTERED_ENVS for i in ids); "
+            "print(type(env.unwrapped).__name__)")
+    out = _fresh(code)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "StackWineEnv"
+
+
+def test_gym_make_with_the_package_prefix():
+    out = _fresh("import gymnasium as gym; env = gym.make('ms_imagine:PhoneOnBase-v1', obs_mode='none'); "
+                 "print(env.unwrapped.spec.id)")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "PhoneOnBase-v1"
+
+
+def test_every_task_declares_its_metadata_and_execution():
+    from ms_imagine.execution.config import ExecConfig
+    from ms_imagine.registration import declared_tasks
+    from ms_imagine.tasks.registry import TASK_GROUPS, task_class, task_ids
+
+    assert set(declared_tasks()) == set(ALL_TASKS)  # the lazy registration sees every task file
+    names = set()
+    for env_id in ALL_TASKS:
+        cls = task_class(env_id)
+        assert cls.GROUP in TASK_GROUPS and cls.SHORT_NAME and cls.SHORT_NAME not in names
+        names.add(cls.SHORT_NAME)
+        assert isinstance(cls.EXEC_CONFIG, ExecConfig)
+    assert len(task_ids("rlbench")) == 6
+    assert sum(len(task_ids(g)) for g in TASK_GROUPS) == len(ALL_TASKS)
+
+
+def test_paper_figures_come_from_the_task_files():
+    from ms_imagine.eval.paper import paper_success, rlbench_order, short_name
+
+    assert rlbench_order()[:2] == ["PhoneOnBase-v1", "StackWine-v1"]
+    assert paper_success("PhoneOnBase-v1", "imagine", 10) == 90.67
+    assert paper_success("PutKnifeInKnifeBlock-v1", "expert") == 90.6
+    assert paper_success("MugTree-v1", "imagine", 10) == 80.0
+    assert paper_success("MugTree-v1", "imagine", 1) is None
+    assert short_name("OpenMicrowave-v1") == "open-microwave" and short_name("Nope-v1") == "Nope-v1"
+
+
+def test_exec_config_rejects_unknown_options():
+    from ms_imagine.execution.config import ExecConfig
+
+    with pytest.raises(ValueError, match="attach"):
+        ExecConfig(attach="sphere")
+    with pytest.raises(ValueError, match="place_motion"):
+        ExecConfig(place_motion="teleport")
