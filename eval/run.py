@@ -39,8 +39,11 @@ class Args:
     env_id: Annotated[str, tyro.conf.arg(aliases=["-e"])] = "StackWine-v1"
     """env id (the "ms_imagine:" prefix is accepted), a task group (rlbench, real-robot, long-horizon, articulated,
     ablation), or "all" for every task"""
-    policy: Literal["imagine", "expert"] = "imagine"
-    """imagine: the Imagination Policy; expert: the ground-truth key-frame poses (the paper's upper bound)"""
+    policy: Literal["imagine", "expert", "match"] = "imagine"
+    """imagine: the Imagination Policy; expert: the ground-truth key-frame poses (the paper's upper bound); match: the
+    training-free baseline that registers the observed clouds to the demos of --data"""
+    data: Optional[str] = None
+    """--policy match: the training set (`ms-imagine demos convert`) whose demos it registers to"""
     checkpoint: Optional[str] = None
     """folder holding the pick and place checkpoints (pick.pt / place.pt, or training folders pick/ and place/);
     default: the shipped ms_imagine/checkpoints"""
@@ -199,6 +202,10 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
         for r in range(args.runs):
             if args.policy == "expert":
                 agent = ExpertAgent()
+            elif args.policy == "match":
+                policy = policies[r]
+                out["checkpoint"] = {"data": args.data}
+                agent = ImagineAgent(policy, candidates=args.candidates)
             else:
                 policy = policies[r]
                 out["checkpoint"] = {k: v["path"] for k, v in policy.info.items()}
@@ -206,12 +213,12 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
             episodes = []
             bar = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True, disable=args.quiet)
             for i in bar:
-                if r == 0 and i == 0 and args.policy == "imagine":
+                if r == 0 and i == 0 and args.policy != "expert":
                     log.reset(seed=args.seed)
                     for w in check_policy_covers(policy, env):
                         warnings.warn(w)
                         out["warnings"].append(w)
-                img = (Path(image_root) / env_id / f"run{r}_seed{args.seed + i}.png") if image_root and args.policy == "imagine" else None
+                img = (Path(image_root) / env_id / f"run{r}_seed{args.seed + i}.png") if image_root and args.policy != "expert" else None
                 ep = run_episode(env, log, agent, args.seed + i, max_steps, img)
                 ep.update(run=r, episode=i)
                 episodes.append(ep)
@@ -291,6 +298,16 @@ def main(args: Args) -> int:
     if args.num_episodes < 1 or args.runs < 1:
         raise SystemExit("--num-episodes and --runs must be >= 1")
     policies = []
+    if args.policy == "match":
+        if args.data is None:
+            print("error: --policy match needs --data (a training set from `ms-imagine demos convert`)", file=sys.stderr)
+            return 2
+        if not Path(args.data).is_file():
+            print(f"error: --data {args.data}: no such file", file=sys.stderr)
+            return 2
+        from ms_imagine.policy.match import MatchPolicy
+
+        policies = [MatchPolicy.from_training_set(args.data)] * args.runs
     if args.policy == "imagine":
         policies = [load_policy(args.checkpoint, args.policy_seed + r, args.steps) for r in range(args.runs)]
     results = []

@@ -1,0 +1,131 @@
+"""Rigid registration of one segmented cloud onto another (small_gicp), for the training-free match policy and for
+refining imagined clouds.
+
+    src, tgt = prepare(points_a), prepare(points_b)        # (n, 3) world points -> downsampled, covariances, KdTree
+    fit = register(src, tgt)                               # fit.T: (4, 4) with T @ src ~ tgt; fit.fit in [0, 1]
+
+small_gicp's GICP is local: it needs a start near the answer. ``register`` is global by trying many starts, each
+with the centroids aligned: the 24 proper sign / axis-order variants of a PCA-frame alignment (what a PCA frame leaves
+undetermined) and a sweep of turns about the world z axis (objects on a table differ mostly by a yaw). Every start
+runs a short GICP with a wide correspondence radius on the clouds at twice the voxel size; the best few are refined at
+full resolution with a tight one, and the one with the largest ``fit`` wins. ``fit`` is the smaller of the two shares of points lying within ``inlier_dist`` of the other
+cloud, so a small cloud matched inside a large one, or a flipped match of a near-symmetric one, scores low.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Prepared", "Fit", "prepare", "register", "fit_share", "start_rotations"]
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A cloud ready to register: the downsampled points (float64), small_gicp's cloud (with covariances) and KdTree,
+    the centroid, the PCA axes (columns, largest variance first), and the same at twice the voxel size for the
+    global search."""
+
+    points: np.ndarray
+    cloud: object
+    tree: object
+    centroid: np.ndarray
+    axes: np.ndarray
+    coarse: "Prepared | None" = None
+
+
+@dataclass(frozen=True)
+class Fit:
+    T: np.ndarray
+    """(4, 4) float64: T @ source ~ target"""
+    fit: float
+    """min over the two directions of the share of points within inlier_dist of the other cloud"""
+    rmse: float
+    """m, root mean square distance of the source inliers to the target"""
+
+
+def prepare(points: np.ndarray, voxel: float = 0.004, coarse: bool = True) -> Prepared:
+    """(n, >= 3) points (xyz first) -> a Prepared cloud, downsampled on a ``voxel`` m grid."""
+    import small_gicp
+
+    xyz = np.ascontiguousarray(np.asarray(points, dtype=np.float64)[:, :3])
+    if len(xyz) < 10:
+        raise ValueError(f"a cloud to register needs at least 10 points; got {len(xyz)}")
+    cloud, tree = small_gicp.preprocess_points(xyz, downsampling_resolution=voxel, num_neighbors=10)
+    pts = np.asarray(cloud.points())[:, :3].copy()
+    c = pts.mean(0)
+    _, v = np.linalg.eigh(np.cov((pts - c).T))
+    return Prepared(pts, cloud, tree, c, v[:, ::-1], prepare(xyz, 2 * voxel, coarse=False) if coarse else None)
+
+
+def _proper_signed_permutations() -> list[np.ndarray]:
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            M = np.zeros((3, 3))
+            M[range(3), perm] = signs
+            if np.linalg.det(M) > 0:
+                out.append(M)
+    return out
+
+
+_SIGNED_PERMUTATIONS = _proper_signed_permutations()  # the 24 rotations of the cube
+
+
+def start_rotations(source: Prepared, target: Prepared, yaw_steps: int = 12) -> list[np.ndarray]:
+    """(3, 3) rotations to start from: the PCA-frame alignments (target axes M source axes^T for the 24 proper
+    signed permutations M) and ``yaw_steps`` turns about the world z axis."""
+    out = [target.axes @ M @ source.axes.T for M in _SIGNED_PERMUTATIONS]
+    for a in np.arange(yaw_steps) * 2 * np.pi / yaw_steps:
+        c, s = np.cos(a), np.sin(a)
+        out.append(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
+    return out
+
+
+def fit_share(T: np.ndarray, source: Prepared, target: Prepared, inlier_dist: float) -> tuple[float, float]:
+    """(fit, rmse) of ``T @ source`` against ``target`` (see Fit)."""
+    moved = source.points @ T[:3, :3].T + T[:3, 3]
+    _, d_st = target.tree.batch_nearest_neighbor_search(moved)
+    back = (target.points - T[:3, 3]) @ T[:3, :3]  # T^-1 @ target
+    _, d_ts = source.tree.batch_nearest_neighbor_search(back)
+    d_st, d_ts = np.sqrt(np.asarray(d_st, dtype=np.float64)), np.sqrt(np.asarray(d_ts, dtype=np.float64))
+    inl = d_st <= inlier_dist
+    fit = min(float(inl.mean()), float((d_ts <= inlier_dist).mean()))
+    rmse = float(np.sqrt(np.mean(d_st[inl] ** 2))) if inl.any() else float("inf")
+    return fit, rmse
+
+
+def _gicp(source: Prepared, target: Prepared, T0: np.ndarray, radius: float, iterations: int) -> np.ndarray:
+    import small_gicp
+
+    r = small_gicp.align(target.cloud, source.cloud, target.tree, init_T_target_source=T0, registration_type="GICP",
+                         max_correspondence_distance=radius, max_iterations=iterations)
+    return np.asarray(r.T_target_source, dtype=np.float64)
+
+
+def register(source: Prepared, target: Prepared, *, inlier_dist: float = 0.005, coarse_radius: float = 0.03,
+             refine: int = 3, yaw_steps: int = 12, starts: list[np.ndarray] | None = None) -> Fit:
+    """The rigid T with T @ source ~ target (see the module docstring). ``starts``: (4, 4) starting transforms to
+    use instead of the global search (e.g. a prediction to refine)."""
+    if starts is None:
+        starts = []
+        for R in start_rotations(source, target, yaw_steps):
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = target.centroid - R @ source.centroid
+            starts.append(T)
+    cs, ct = source.coarse or source, target.coarse or target
+    coarse = []
+    for T0 in starts:
+        T = _gicp(cs, ct, np.asarray(T0, dtype=np.float64), coarse_radius, 15)
+        coarse.append((fit_share(T, cs, ct, 2 * inlier_dist)[0], T))
+    coarse.sort(key=lambda x: -x[0])
+    best = None
+    for _, T in coarse[:refine]:
+        T = _gicp(source, target, T, 2 * inlier_dist, 30)
+        fit, rmse = fit_share(T, source, target, inlier_dist)
+        if best is None or (fit, -rmse) > (best.fit, -best.rmse):
+            best = Fit(T, fit, rmse)
+    return best

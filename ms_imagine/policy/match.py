@@ -1,0 +1,163 @@
+"""The training-free match policy (after Match Policy, Huang et al., ICRA 2025): register the observed clouds onto the
+stored demo clouds and reuse the demo's key-frame.
+
+    policy = MatchPolicy.from_training_set("runs/data/train.h5")      # the file `ms-imagine train` reads
+    grasp = policy.predict_pick(P_b, "pick up the phone")            # the same calls as ms_imagine.policy.Policy
+    place = policy.predict_place(P_a, P_b, "put the phone on the base", tcp, stage="place")
+
+For one key-frame it takes the demo samples of the same kind with the same conditioning text (the same instruction;
+all samples of that kind where none has it), registers each demo's P_b onto the observed P_b (T_B) and, for place
+and preplace, each demo's P_a onto the observed P_a (T_A) (ms_imagine.point_registration), and ranks the demos by
+the registration fit (place: the smaller of the two fits). A demo's targets T_a, T_b then carry over to the observed
+clouds as T_a T_A^-1 and T_b T_B^-1, and the actions are the imagination policy's (ms_imagine.geometry.pick_action,
+place_action): the grasp T_B T_b^-1 and the object's motion T_A T_a^-1 T_b T_B^-1. The best match is returned
+with the next ``candidates - 1`` matches as alternatives, which the agent tries where a pose cannot be planned.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ms_imagine.dataset import Sample, conditioning_text, read_training_set
+from ms_imagine.geometry import invert_transform, pick_action, place_action
+from ms_imagine.point_registration import Fit, Prepared, prepare, register
+
+from .policy import Imagination
+
+__all__ = ["MatchPolicy"]
+
+
+@dataclass
+class _Demo:
+    sample: Sample
+    text: str
+    pa: Prepared | None = None
+    pb: Prepared | None = None
+
+    def prepared(self, voxel: float) -> tuple[Prepared, Prepared]:
+        if self.pb is None:
+            self.pb = prepare(self.sample.pb, voxel)
+            if self.sample.kind != "pick":
+                self.pa = prepare(self.sample.pa, voxel)
+        return self.pa, self.pb
+
+
+def _transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    return xyz @ T[:3, :3].T + T[:3, 3]
+
+
+class MatchPolicy:
+    """Key-frames by registration to stored demos (see the module docstring); no training, no model."""
+
+    def __init__(self, samples: list[Sample], *, tcp_in_gripper: np.ndarray | None = None, voxel: float = 0.004,
+                 inlier_dist: float = 0.005, info: dict | None = None) -> None:
+        if not samples:
+            raise ValueError("MatchPolicy needs at least one demo sample")
+        self.demos = [_Demo(s, conditioning_text(s.kind, s.instruction)) for s in samples]
+        self.tcp_in_gripper = np.eye(4) if tcp_in_gripper is None else np.asarray(tcp_in_gripper, dtype=np.float64)
+        self.voxel, self.inlier_dist = voxel, inlier_dist
+        self.info = info or {}
+        self._observed: dict[str, Prepared] = {}
+
+    @classmethod
+    def from_training_set(cls, path: str | os.PathLike, **kw) -> "MatchPolicy":
+        import json
+
+        samples, attrs = read_training_set(path)
+        tcp = attrs.get("tcp_in_gripper")
+        tcp = None if tcp is None else np.asarray(json.loads(tcp) if isinstance(tcp, str) else tcp).reshape(4, 4)
+        summary = {"env_ids": sorted({s.env_id for s in samples}), "texts": sorted({conditioning_text(s.kind, s.instruction) for s in samples})}
+        info = {k: {"path": str(path), "step": None, "data_summary": summary} for k in ("pick", "place")}
+        return cls(samples, tcp_in_gripper=tcp, info=info, **kw)
+
+    def instructions(self, kind: str) -> list[str]:
+        """The conditioning texts of the stored samples of ``kind`` ("pick", or "place" for preplace and place)."""
+        kinds = ("pick",) if kind == "pick" else ("preplace", "place")
+        return sorted({d.text for d in self.demos if d.sample.kind in kinds})
+
+    # ------------------------------------------------------------------------------------------------------------
+    def _prepare_observed(self, cloud) -> Prepared:
+        """Observed clouds are prepared once (preplace and place see the same ones)."""
+        xyz = np.ascontiguousarray(np.asarray(cloud, dtype=np.float64)[:, :3])
+        key = hashlib.sha1(xyz.tobytes()).hexdigest()
+        if key not in self._observed:
+            if len(self._observed) > 8:
+                self._observed.clear()
+            self._observed[key] = prepare(xyz, self.voxel)
+        return self._observed[key]
+
+    def _candidates(self, kind: str, text: str) -> list[_Demo]:
+        same_kind = [d for d in self.demos if d.sample.kind == kind]
+        if not same_kind:
+            raise RuntimeError(f"the match policy's demos have no {kind!r} samples")
+        return [d for d in same_kind if d.text == text] or same_kind
+
+    def _fit(self, demo_cloud: Prepared, observed: Prepared) -> Fit:
+        return register(demo_cloud, observed, inlier_dist=self.inlier_dist)
+
+    @staticmethod
+    def _ranked(ims: list[Imagination], candidates: int) -> Imagination:
+        ims = sorted(ims, key=lambda im: -im.extra["fit"])[:candidates]
+        best = ims[0]
+        best.extra["alternatives"] = ims[1:]
+        return best
+
+    def predict_pick(self, P_b, instruction: str, *, steps: int | None = None, stage: str = "pick",
+                     candidates: int = 1) -> Imagination:
+        """World TCP grasp (4, 4) for the object cloud P_b (n, 6): the best-registered demo's grasp."""
+        if candidates < 1:
+            raise ValueError(f"candidates={candidates}: must be >= 1")
+        t0 = time.perf_counter()
+        text = conditioning_text(stage, instruction)
+        pb = np.asarray(P_b, dtype=np.float64)
+        obs_b = self._prepare_observed(pb)
+        ims = []
+        for demo in self._candidates("pick", text):
+            s = demo.sample
+            fb = self._fit(demo.prepared(self.voxel)[1], obs_b)
+            T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
+            grasp_frame = pick_action(T_b)
+            pose = grasp_frame @ self.tcp_in_gripper
+            world = _transform(grasp_frame, s.pab.astype(np.float64))
+            held = np.concatenate([world[: len(s.pa)], s.pa[:, 3:]], 1)  # the demo's gripper, at the grasp
+            ims.append(Imagination("pick", pose, np.eye(4), s.pab.astype(np.float64), world, held, pb, np.eye(4), T_b,
+                                   0.0, fb.rmse, 0, text,
+                                   extra={"fit": fb.fit, "demo": s.source}))
+        best = self._ranked(ims, candidates)
+        best.seconds = time.perf_counter() - t0
+        return best
+
+    def predict_place(self, P_a, P_b, instruction: str, current_tcp_pose, *, stage: str = "place",
+                      steps: int | None = None, candidates: int = 1) -> Imagination:
+        """World TCP pose (4, 4) that puts the held object P_b where the best-registered demo put it relative to the
+        placement P_a; current_tcp_pose: the TCP pose holding the object as P_b shows it."""
+        if stage not in ("place", "preplace"):
+            raise ValueError(f"stage={stage!r}: must be 'place' or 'preplace'")
+        if candidates < 1:
+            raise ValueError(f"candidates={candidates}: must be >= 1")
+        t0 = time.perf_counter()
+        text = conditioning_text(stage, instruction)
+        pa, pb = np.asarray(P_a, dtype=np.float64), np.asarray(P_b, dtype=np.float64)
+        tcp = np.asarray(current_tcp_pose, dtype=np.float64)
+        obs_a, obs_b = self._prepare_observed(pa), self._prepare_observed(pb)
+        ims = []
+        for demo in self._candidates(stage, text):
+            s = demo.sample
+            demo_a, demo_b = demo.prepared(self.voxel)
+            fa, fb = self._fit(demo_a, obs_a), self._fit(demo_b, obs_b)
+            T_a = s.Ta.astype(np.float64) @ invert_transform(fa.T)
+            T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
+            motion = place_action(T_a, T_b)
+            world = _transform(invert_transform(T_a), s.pab.astype(np.float64))
+            ims.append(Imagination(stage, motion @ tcp, motion, s.pab.astype(np.float64), world, pa, pb, T_a, T_b,
+                                   fa.rmse, fb.rmse, 0, text,
+                                   extra={"fit": min(fa.fit, fb.fit), "fit_a": fa.fit, "fit_b": fb.fit,
+                                          "demo": s.source}))
+        best = self._ranked(ims, candidates)
+        best.seconds = time.perf_counter() - t0
+        return best
