@@ -1,6 +1,6 @@
 """`ms-imagine demos convert`: ManiSkill demo trajectories -> an Imagination Policy training set (h5).
 
-    ms-imagine demos convert --traj-path A/trajectory.h5 [--traj-path B/trajectory.h5 ...] -o train.h5 \
+    ms-imagine demos convert --traj-path A/trajectory.h5 [--traj-path B/trajectory.h5 ...] --out train.h5 \
         [--voxel-size 0.004] [--num-points 2048] [--cameras front wrist ...] [--camera-size 128]
 
 For every episode and pick-place cycle it restores the recorded env state at the cycle's start (the first frame for
@@ -35,7 +35,7 @@ from typing import Annotated, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.geometry import invert_transform, pose_to_matrix
+from ms_imagine.usage import INTERRUPTED, UsageError, at_least, input_file, output_file, run
 
 # A restored first frame may differ from the recording by float noise only; anything larger means the task
 # (geometry, randomisation) changed since the demo was recorded.
@@ -50,8 +50,10 @@ class DemoError(RuntimeError):
 class Args:
     traj_path: Annotated[list[str], tyro.conf.UseAppendAction]
     """trajectory .h5 recorded by `ms-imagine demos generate` (repeat the flag for several files / tasks)"""
-    output: Annotated[str, tyro.conf.arg(aliases=["-o"])]
-    """the training-set .h5 to write"""
+    out: Annotated[str, tyro.conf.arg(aliases=["--output"])]
+    """the training-set .h5 to write (--output is a deprecated alias)"""
+    overwrite: bool = False
+    """replace --out if it exists (otherwise an existing file is an error)"""
     voxel_size: float = 0.004
     """m, the Dataset's voxel downsampling (stored as a file attr; clouds are stored before downsampling)"""
     num_points: int = 2048
@@ -172,6 +174,8 @@ def _make_env(env_id: str, meta: dict, camera_size: int):
 
 
 def _matrix(pose) -> np.ndarray:
+    from ms_imagine.geometry import pose_to_matrix
+
     """4x4 float64 of sub-env 0 of a batched Pose (an Actor's or a Link's)."""
     return pose_to_matrix(pose)[0].cpu().numpy().astype(np.float64)
 
@@ -181,6 +185,7 @@ def episode_samples(env, h5_group, ep: _Episode, where: str, cameras=None) -> li
     cycle's start and one sample per key-frame of the cycle."""
     from mani_skill.trajectory.utils import index_dict
 
+    from ms_imagine.geometry import invert_transform
     from ms_imagine.gripper import gripper_cloud
     from ms_imagine.perception import EmptySegmentationError, segment_roles_rgbd
 
@@ -234,6 +239,8 @@ def episode_samples(env, h5_group, ep: _Episode, where: str, cameras=None) -> li
 
 def convert(traj_paths: list[str], output: str, voxel_size=0.004, num_points=2048, cameras=None, camera_size=128,
             count=None, quiet=False) -> dict:
+    """Render and convert every episode; on Ctrl-C the episodes finished so far are written, and the result says
+    ``interrupted``."""
     from tqdm import tqdm
 
     import ms_imagine  # noqa: F401
@@ -241,7 +248,7 @@ def convert(traj_paths: list[str], output: str, voxel_size=0.004, num_points=204
     from ms_imagine.list_tasks import registered_env_ids
 
     known = registered_env_ids()
-    samples, sources = [], []
+    samples, sources, interrupted = [], [], False
     t0 = time.time()
     n_episodes = 0
     for p in traj_paths:
@@ -252,32 +259,48 @@ def convert(traj_paths: list[str], output: str, voxel_size=0.004, num_points=204
             if env_id not in known:
                 raise DemoError(f"{path}: unknown env id {env_id!r}; ms-imagine tasks: {', '.join(known)}")
             env = _make_env(env_id, meta, camera_size)
+            done = 0
             try:
                 for ep in tqdm(episodes[:count], desc=f"convert {env_id}", dynamic_ncols=True, disable=quiet):
                     samples += episode_samples(env, h5[f"traj_{ep.episode_id}"], ep,
                                                f"{path} episode {ep.episode_id}", cameras)
                     n_episodes += 1
+                    done += 1
+            except KeyboardInterrupt:
+                interrupted = True
             finally:
                 env.close()
-        sources.append(dict(path=str(path), env_id=env_id, episodes=len(episodes[:count])))
+        sources.append(dict(path=str(path), env_id=env_id, episodes=done))
+        if interrupted:
+            break
     attrs = dict(source_trajectories=sources, voxel_size=float(voxel_size), num_points=int(num_points),
                  cameras=cameras or "all", camera_size=int(camera_size), format="ms-imagine training set v1")
-    write_training_set(output, samples, attrs)
-    return dict(samples=len(samples), episodes=n_episodes, seconds=time.time() - t0)
+    if samples:
+        write_training_set(output, samples, attrs)
+    return dict(samples=len(samples), episodes=n_episodes, seconds=time.time() - t0, interrupted=interrupted)
 
 
 def main(args: Args) -> int:
+    for flag, value in (("--num-points", args.num_points), ("--camera-size", args.camera_size), ("--count", args.count)):
+        at_least(flag, value, 1)
+    at_least("--voxel-size", args.voxel_size, 1e-6)
+    for p in args.traj_path:
+        input_file("--traj-path", p)
+    output_file("--out", args.out, overwrite=args.overwrite)
     try:
-        stats = convert(args.traj_path, args.output, args.voxel_size, args.num_points, args.cameras,
+        stats = convert(args.traj_path, args.out, args.voxel_size, args.num_points, args.cameras,
                         args.camera_size, args.count, args.quiet)
     except DemoError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UsageError(str(e)) from None
+    if stats["interrupted"]:
+        print("interrupted: " + (f"wrote {args.out} with the {stats['episodes']} episodes converted so far"
+                                  if stats["samples"] else "nothing converted, nothing written"), file=sys.stderr)
+        return INTERRUPTED
     rate = 60 * stats["samples"] / max(stats["seconds"], 1e-9)
-    print(f"wrote {args.output}: {stats['samples']} samples from {stats['episodes']} episodes "
+    print(f"wrote {args.out}: {stats['samples']} samples from {stats['episodes']} episodes "
           f"in {stats['seconds']:.1f} s ({rate:.0f} samples/min)")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    sys.exit(run(Args, main))

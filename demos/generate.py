@@ -1,6 +1,6 @@
 """`ms-imagine demos generate`: motion-planned expert demos as ManiSkill trajectories (.h5 + .json).
 
-    ms-imagine demos generate -e StackWine-v1 -n 10 [--seed 0] [-o ROOT] [--num-procs 2]
+    ms-imagine demos generate -e StackWine-v1 -n 10 [--seed 0] [--output-dir ROOT] [--num-procs 2] [--append | --overwrite]
 
 Runs the task's key-frame expert inside ManiSkill's RecordEpisode (obs_mode "none", control_mode "pd_joint_pos",
 source_type "motionplanning") and writes ROOT/ENV_ID/motionplanning/trajectory.{h5,json}. Only successful episodes
@@ -10,17 +10,22 @@ and each kept episode's seed is in the json as ManiSkill records it. Every json 
 `cycle_steps`: the step at which each pick-place cycle began (when the executor pointed the task at it with
 `set_cycle`; [0] for single-cycle tasks), the frame a converter observes that cycle at.
 
-Atomic: episodes are recorded into a hidden temporary folder next to the output and moved into place only when
-the run finishes, so an interrupted run never leaves a file that looks complete.
+Atomic: episodes are recorded into a hidden temporary folder next to the output and moved into place when the run
+ends. Ctrl-C ends it too: the demos finished by then are kept as a valid trajectory pair, and the exit status is 130.
+An existing output is never replaced silently: ``--append`` adds the new demos to it (skipping seeds it already
+has), ``--overwrite`` replaces it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +33,8 @@ from typing import Annotated, Optional
 
 import numpy as np
 import tyro
+
+from ms_imagine.usage import INTERRUPTED, UsageError, at_least, output_dir, run
 
 SOURCE_TYPE = "motionplanning"
 SOURCE_DESC = "ms-imagine key-frame expert: ground-truth key-frame poses executed with mplib (ms_imagine.execution)"
@@ -41,8 +48,13 @@ class Args:
     """number of successful demos to keep"""
     seed: int = 0
     """first episode seed"""
-    record_dir: Annotated[Optional[str], tyro.conf.arg(aliases=["-o"])] = None
-    """output root; default ManiSkill's demo directory ($MS_ASSET_DIR or ~/.maniskill, then /demos)"""
+    output_dir: Annotated[Optional[str], tyro.conf.arg(aliases=["--record-dir"])] = None
+    """output root; default ManiSkill's demo directory ($MS_ASSET_DIR or ~/.maniskill, then /demos)
+    (--record-dir is a deprecated alias)"""
+    append: bool = False
+    """add the demos to an existing trajectory file (seeds it already holds are skipped)"""
+    overwrite: bool = False
+    """replace an existing trajectory file"""
     num_procs: int = 1
     """worker processes, each with its own simulator"""
     max_attempts_factor: float = 3.0
@@ -63,12 +75,31 @@ def output_paths(record_dir: Optional[str], env_id: str, traj_name: str = "traje
     return h5, h5.with_suffix(".json")
 
 
-def check_env_id(env_id: str) -> None:
+def check_env_id(env_id: str) -> str:
+    """The env id without the "ms_imagine:" prefix; a UsageError for an id this package does not have."""
     from ms_imagine.list_tasks import registered_env_ids
 
+    env_id = env_id.removeprefix("ms_imagine:")
     ids = registered_env_ids()
     if env_id not in ids:
-        raise SystemExit(f"unknown env id {env_id!r}; ms-imagine tasks: {', '.join(ids)}")
+        raise UsageError(f"-e: unknown env id {env_id!r}; ms-imagine tasks: {', '.join(ids)}")
+    return env_id
+
+
+@contextlib.contextmanager
+def _deferred_interrupt():
+    """Ctrl-C inside the block takes effect at its end, so an episode is written with its json record or not at all."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    old = signal.signal(signal.SIGINT, lambda *a: got.append(a))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+    if got:
+        raise KeyboardInterrupt
 
 
 def keyframe_records(base, steps: dict, tcp_poses: list[np.ndarray]) -> list[dict]:
@@ -117,7 +148,8 @@ class CycleStarts:
 
 def _record(env_id: str, seeds: list[int], want: int, out_dir: str, traj_name: str, max_failures: int,
             position: int = 0, quiet: bool = False, env_kwargs: Optional[dict] = None) -> dict:
-    """Record `want` successful demos from `seeds` into out_dir/traj_name.{h5,json}. Returns counts."""
+    """Record `want` successful demos from `seeds` into out_dir/traj_name.{h5,json}. Returns counts; Ctrl-C stops it
+    with the demos finished so far written (``interrupted`` True)."""
     import gymnasium as gym
     from tqdm import tqdm
 
@@ -132,38 +164,49 @@ def _record(env_id: str, seeds: list[int], want: int, out_dir: str, traj_name: s
                         source_type=SOURCE_TYPE, source_desc=SOURCE_DESC, record_reward=False, save_on_reset=False)
     logged = StepLog(rec)
     starts = CycleStarts(env.unwrapped)
-    kept, failed, failures = 0, 0, {}
+    kept, failed, failures, interrupted = 0, 0, {}, False
     bar = tqdm(total=want, desc=f"{env_id} [{position}]", position=position, dynamic_ncols=True, disable=quiet)
     t0 = time.time()
-    for seed in seeds:
-        if kept >= want or failed > max_failures:
-            break
-        starts.clear()
-        result = solve_expert(logged, seed=seed)
-        base = env.unwrapped
-        if result.success:
-            keyframes = keyframe_records(base, result.keyframe_steps, logged.tcp_poses)
-            cycles = sorted({kf["cycle"] for kf in keyframes})
-            if cycles != list(range(base.num_cycles)):  # "success" must mean every cycle was recorded
-                raise RuntimeError(f"{env_id} seed {seed}: solved, but key-frames of cycles {cycles} only "
-                                   f"(of {base.num_cycles}); key-frame steps {result.keyframe_steps}")
-            rec.flush_trajectory()
-            ep = rec._json_data["episodes"][-1]
-            ep["instruction"] = base.instruction[0]
-            ep["keyframes"] = keyframes
-            ep["cycle_steps"] = starts.record(keyframes)
-            dump_json(rec._json_path, rec._json_data, indent=2)
-            kept += 1
-            bar.update(1)
-        else:
-            rec.flush_trajectory(save=False)
-            failed += 1
-            reason = result.failed_stage or "not solved"
-            failures[reason.split(":")[0]] = failures.get(reason.split(":")[0], 0) + 1
-        bar.set_postfix(failed=failed)
+    try:
+        for seed in seeds:
+            if kept >= want or failed > max_failures:
+                break
+            starts.clear()
+            result = solve_expert(logged, seed=seed)
+            base = env.unwrapped
+            if result.success:
+                keyframes = keyframe_records(base, result.keyframe_steps, logged.tcp_poses)
+                cycles = sorted({kf["cycle"] for kf in keyframes})
+                if cycles != list(range(base.num_cycles)):  # "success" must mean every cycle was recorded
+                    raise RuntimeError(f"{env_id} seed {seed}: solved, but key-frames of cycles {cycles} only "
+                                       f"(of {base.num_cycles}); key-frame steps {result.keyframe_steps}")
+                with _deferred_interrupt():
+                    rec.flush_trajectory()
+                    ep = rec._json_data["episodes"][-1]
+                    ep["instruction"] = base.instruction[0]
+                    ep["keyframes"] = keyframes
+                    ep["cycle_steps"] = starts.record(keyframes)
+                    dump_json(rec._json_path, rec._json_data, indent=2)
+                kept += 1
+                bar.update(1)
+            else:
+                rec.flush_trajectory(save=False)
+                failed += 1
+                reason = result.failed_stage or "not solved"
+                failures[reason.split(":")[0]] = failures.get(reason.split(":")[0], 0) + 1
+            bar.set_postfix(failed=failed)
+    except KeyboardInterrupt:
+        interrupted = True  # the episode under way is dropped (save_on_reset=False), the finished ones stay
     bar.close()
     rec.close()
-    return dict(kept=kept, failed=failed, failures=failures, seconds=time.time() - t0)
+    return dict(kept=kept, failed=failed, failures=failures, seconds=time.time() - t0, interrupted=interrupted)
+
+
+def _recorded_seeds(json_path: Path) -> set[int]:
+    import json
+
+    episodes = json.loads(json_path.read_text()).get("episodes", [])
+    return {int(e["episode_seed"]) for e in episodes if "episode_seed" in e}
 
 
 def _record_star(kw):
@@ -177,41 +220,66 @@ def _merge(parts: list[Path], out_h5: Path) -> None:
 
 
 def main(args: Args) -> int:
-    check_env_id(args.env_id)
-    if args.num_demos < 1 or args.num_procs < 1:
-        raise SystemExit("--num-demos and --num-procs must be >= 1")
-    h5, js = output_paths(args.record_dir, args.env_id, args.traj_name)
-    h5.parent.mkdir(parents=True, exist_ok=True)
+    env_id = check_env_id(args.env_id)
+    for flag, value in (("--num-demos", args.num_demos), ("--num-procs", args.num_procs),
+                        ("--camera-size", args.camera_size)):
+        at_least(flag, value, 1)
+    at_least("--max-attempts-factor", args.max_attempts_factor, 0)
+    if args.append and args.overwrite:
+        raise UsageError("--append and --overwrite: pass one of them")
+    h5, js = output_paths(args.output_dir, env_id, args.traj_name)
+    exists = h5.exists() or js.exists()
+    if exists and not (args.append or args.overwrite):
+        raise UsageError(f"{h5} exists; pass --append to add demos to it or --overwrite to replace it")
+    if args.append and exists and not (h5.is_file() and js.is_file()):
+        raise UsageError(f"--append: {h5} and {js} must both exist")
+    output_dir("--output-dir", h5.parent)
+    skip = _recorded_seeds(js) if args.append and exists else set()
     tmp = Path(tempfile.mkdtemp(prefix=f".{args.traj_name}.partial-", dir=h5.parent))
     max_failures = int(args.num_demos * args.max_attempts_factor) + 10
     P = min(args.num_procs, args.num_demos)
     wants = [args.num_demos // P + (1 if p < args.num_demos % P else 0) for p in range(P)]
-    horizon = args.num_demos + max_failures + 1
+    horizon = args.num_demos + max_failures + 1 + len(skip)
     jobs = [
-        dict(env_id=args.env_id, seeds=[args.seed + p + k * P for k in range(horizon)], want=wants[p],
-             out_dir=str(tmp), traj_name=f"part{p}", max_failures=max_failures // P + 1, position=p,
+        dict(env_id=env_id, seeds=[s for k in range(horizon) if (s := args.seed + p + k * P) not in skip],
+             want=wants[p], out_dir=str(tmp), traj_name=f"part{p}", max_failures=max_failures // P + 1, position=p,
              quiet=args.quiet, env_kwargs={} if args.camera_size is None else dict(camera_size=args.camera_size))
         for p in range(P)
     ]
     t0 = time.time()
+    interrupted = False
     try:
         if P == 1:
             stats = [_record(**jobs[0])]
         else:
             with mp.get_context("spawn").Pool(P) as pool:
-                stats = pool.map(_record_star, jobs)
-        parts = [tmp / f"part{p}.h5" for p in range(P)]
-        if P == 1:
+                pending = pool.map_async(_record_star, jobs)
+                try:
+                    stats = pending.get()
+                except KeyboardInterrupt:  # the workers got it too: they write what they finished and return
+                    interrupted = True
+                    stats = pending.get(timeout=300)
+        interrupted = interrupted or any(s["interrupted"] for s in stats)
+        kept = sum(s["kept"] for s in stats)
+        failed = sum(s["failed"] for s in stats)
+        parts = [tmp / f"part{p}.h5" for p, s in enumerate(stats) if s["kept"]]
+        if args.append and exists:
+            parts = [h5, *parts]
+        if kept == 0:
+            if interrupted:
+                print(f"interrupted: no demo finished; {h5} left as it was", file=sys.stderr)
+                return INTERRUPTED
+            print(f"error: {env_id}: the expert failed on every seed tried ({failed}); nothing written",
+                  file=sys.stderr)
+            return 1
+        if len(parts) == 1:
             final_h5 = parts[0]
         else:
             final_h5 = tmp / "merged.h5"
             _merge(parts, final_h5)
-        kept = sum(s["kept"] for s in stats)
-        failed = sum(s["failed"] for s in stats)
-        if kept == 0:
-            raise SystemExit(f"{args.env_id}: the expert failed on every seed tried ({failed}); nothing written")
-        os.replace(final_h5.with_suffix(".json"), js)  # json first: an h5 without its json is not a valid pair
-        os.replace(final_h5, h5)
+        with _deferred_interrupt():
+            os.replace(final_h5.with_suffix(".json"), js)  # json first: an h5 without its json is not a valid pair
+            os.replace(final_h5, h5)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     wall = time.time() - t0
@@ -219,10 +287,13 @@ def main(args: Args) -> int:
     for s in stats:
         for k, v in s["failures"].items():
             failures[k] = failures.get(k, 0) + v
-    print(f"{args.env_id}: kept {kept} successful demos, {failed} failed seeds"
+    print(f"{env_id}: kept {kept} successful demos, {failed} failed seeds"
           + (f" ({', '.join(f'{k}: {v}' for k, v in sorted(failures.items()))})" if failures else "")
           + f", {wall:.1f} s ({60 * kept / max(wall, 1e-9):.1f} demos/min)")
-    print(f"wrote {h5}\n      {js}")
+    print(f"wrote {h5}\n      {js}" + (" (appended)" if args.append and exists else ""))
+    if interrupted:
+        print(f"interrupted: kept the {kept} demos finished", file=sys.stderr)
+        return INTERRUPTED
     if kept < args.num_demos:
         print(f"warning: only {kept} of {args.num_demos} demos (gave up after {failed} failures)", file=sys.stderr)
         return 1
@@ -230,4 +301,4 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    sys.exit(run(Args, main))

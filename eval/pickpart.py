@@ -32,13 +32,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Literal, Optional
+from typing import TYPE_CHECKING, Annotated, Iterator, Literal, Optional
 
 import numpy as np
-import torch
 import tyro
 
-from ms_imagine.geometry import invert_transform, make_transform, rigid_fit, rotation_angle_deg
+from ms_imagine.usage import UsageError, at_least, input_file, output_file, run
+
+if TYPE_CHECKING:
+    import torch
 
 ENV_ID = "PickPart-v1"
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; held-out episodes start here
@@ -49,15 +51,7 @@ PAPER = {
     "pick": {"rot_err_deg": (0.16, 2.02, 4.82), "trans_err_cm": (0.43, 0.94, 1.72)},
     "place": {"rot_err_deg": (0.36, 2.34, 7.12), "trans_err_cm": (0.55, 1.05, 1.76)},
 }
-TRAIN_RECIPE = (
-    "  ms-imagine demos generate -e PickPart-v1 -n 2000 -o demos\n"
-    "  ms-imagine demos convert --traj-path demos/PickPart-v1/motionplanning/trajectory.h5 -o pickpart.h5\n"
-    "  ms-imagine train --data pickpart.h5 --kind pick --config cpu --steps 69000 "
-    "--set augment_keep_min=0.5 encoder_align=true --out {out}/pick\n"
-    "  ms-imagine train --data pickpart.h5 --kind place --samples pick --config cpu --steps 69000 "
-    "--set augment_keep_min=0.5 encoder_align=true --out {out}/place\n"
-    "(BENCHMARKS.md has the exact runs of the shipped models: 200 demos up to 24000 steps, then 600, 1000 and 2000)")
-_TWIN = torch.diag(torch.tensor([-1.0, -1.0, 1.0, 1.0], dtype=torch.float64))  # 180 deg about the TCP z axis
+_TWIN_DIAG = (-1.0, -1.0, 1.0, 1.0)  # 180 deg about the TCP z axis
 
 
 @dataclass
@@ -79,8 +73,8 @@ class Args:
     convert`) instead of rendering episodes; run i uses sample i (cycling)"""
     kinds: tuple[Literal["pick", "place"], ...] = KINDS
     """which rows to evaluate"""
-    steps: Optional[int] = None
-    """Euler steps per generation (default: each checkpoint's config)"""
+    flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
+    """Euler steps per generation (default: each checkpoint's config; --steps is a deprecated alias)"""
     keep: tuple[float, float] = (0.5, 1.0)
     """random downsampling: each run keeps a uniform fraction in [lo, hi] of the observed points"""
     gripper_symmetric: bool = True
@@ -102,9 +96,12 @@ def rigid_error(X_pred, X_true, symmetric: bool = False) -> tuple[float, float]:
     object frame into the gripper frame): the geodesic angle of R_pred R_true^T and the distance between their
     translations (where each puts the object's centroid). symmetric: the better of X_true and its twin turned
     180 deg about the gripper's z (approach) axis, chosen by rotation error."""
+    import torch
+    from ms_imagine.geometry import rotation_angle_deg
+
     Xp = torch.as_tensor(np.asarray(X_pred), dtype=torch.float64)
     best = None
-    for S in ([torch.eye(4, dtype=torch.float64), _TWIN] if symmetric else [torch.eye(4, dtype=torch.float64)]):
+    for S in ([torch.eye(4, dtype=torch.float64), torch.diag(torch.tensor(_TWIN_DIAG, dtype=torch.float64))] if symmetric else [torch.eye(4, dtype=torch.float64)]):
         Xt = S @ torch.as_tensor(np.asarray(X_true), dtype=torch.float64)
         rot = float(rotation_angle_deg(Xp[:3, :3] @ Xt[:3, :3].T))
         trans = float(torch.linalg.norm(Xp[:3, 3] - Xt[:3, 3]))
@@ -114,15 +111,23 @@ def rigid_error(X_pred, X_true, symmetric: bool = False) -> tuple[float, float]:
 
 
 def _rot4(R: torch.Tensor) -> torch.Tensor:
+    import torch
+    from ms_imagine.geometry import make_transform
+
     return make_transform(R.double(), torch.zeros(3, dtype=torch.float64))
 
 
 def _trans4(t: torch.Tensor) -> torch.Tensor:
+    import torch
+    from ms_imagine.geometry import make_transform
+
     return make_transform(torch.eye(3, dtype=torch.float64), t.double())
 
 
 def true_object_in_gripper(Tb: torch.Tensor, c_b: torch.Tensor) -> torch.Tensor:
     """Ground truth: Tb (world -> gripper frame, a pick sample's T_b) composed with the object's centroid frame."""
+    import torch
+
     return torch.as_tensor(Tb, dtype=torch.float64) @ _trans4(c_b)
 
 
@@ -135,6 +140,8 @@ def place_object_in_gripper(T_a_hat: torch.Tensor, T_b_hat: torch.Tensor, R_a: t
                             c_a: torch.Tensor) -> torch.Tensor:
     """Place (pair generation, P_a = gripper): T_a_hat^-1 T_b_hat maps the object's input frame into the gripper's
     (v = R_a (g - c_a)), so the object in gripper coordinates g is C_a [R_a^T] T_a_hat^-1 T_b_hat [R_b]."""
+    from ms_imagine.geometry import invert_transform
+
     return _trans4(c_a) @ _rot4(R_a.double().T) @ invert_transform(T_a_hat.double()) @ T_b_hat.double() @ _rot4(R_b)
 
 
@@ -152,6 +159,8 @@ class Observation:
 
 def env_observations(seed: int, runs: int, camera_size: int = 128) -> Iterator[Observation]:
     """Held-out PickPart-v1 episodes seed .. seed + runs - 1 at their reset state (every camera)."""
+    from ms_imagine.geometry import invert_transform
+
     import gymnasium as gym
 
     import ms_imagine  # noqa: F401
@@ -191,7 +200,7 @@ def checkpoint_paths(root: Optional[str], kinds) -> dict[str, Path]:
     if not folder.is_dir():
         raise FileNotFoundError(
             f"no pick-part checkpoint folder {folder}; pass --checkpoint DIR holding pick.pt / place.pt or the "
-            "training folders pick/ and place/, e.g. made by\n" + TRAIN_RECIPE.format(out=folder))
+            "training folders pick/ and place/ (BENCHMARKS.md, pick-part, has the commands that train them)")
     out = {}
     for kind in kinds:
         for cand in (folder / f"{kind}.pt", folder / kind):
@@ -211,6 +220,9 @@ def _summary(values: list[float], scale: float = 1.0) -> dict:
 
 def evaluate(policy, observations, args: Args, gripper_points: torch.Tensor, gripper_hold: torch.Tensor) -> dict:
     """Run the protocol; returns {kind: {"rot_err_deg", "trans_err_cm", "runs", "per_run"}}."""
+    import torch
+    from ms_imagine.geometry import rigid_fit
+
     from tqdm import tqdm
 
     from ms_imagine.dataset import conditioning_text, preprocess_cloud
@@ -244,7 +256,7 @@ def evaluate(policy, observations, args: Args, gripper_points: torch.Tensor, gri
             pb_c, _, _, fr_b = preprocess_cloud(pb, m.cfg.num_points, vs, rotation=R_b, generator=g, with_frame=True)
             dev = policy.device
             kw = dict(a_hold=hold[ia][None].to(dev, torch.float32)) if kind == "pick" else {}
-            out = m.sample(pa_c[None].to(dev), pb_c[None].to(dev), [text], steps=args.steps, generator=g,
+            out = m.sample(pa_c[None].to(dev), pb_c[None].to(dev), [text], steps=args.flow_steps, generator=g,
                            frames=(fr_a[None].to(dev), fr_b[None].to(dev)) if m.cfg.dense_frames else None, **kw)
             out = out[0].double().cpu()
             n_a = pa_c.shape[0]
@@ -310,24 +322,31 @@ def _write_json(path: str, payload: dict) -> None:
 
 
 def main(args: Args) -> int:
+    import torch
+
     from ms_imagine.gripper import gripper_cloud
     from ms_imagine.policy.policy import Policy
 
-    if args.runs < 1:
-        print("error: --runs must be >= 1", file=sys.stderr)
-        return 2
+    from ms_imagine.policy.checkpoint import CheckpointError
+
+    for flag, value in (("--runs", args.runs), ("--flow-steps", args.flow_steps), ("--camera-size", args.camera_size)):
+        at_least(flag, value, 1)
+    if not 0 < args.keep[0] <= args.keep[1] <= 1:
+        raise UsageError(f"--keep must be 0 < lo <= hi <= 1; got {args.keep}")
     kinds = tuple(dict.fromkeys(args.kinds))
     if not kinds:
-        print("error: --kinds is empty", file=sys.stderr)
-        return 2
+        raise UsageError("--kinds is empty; give pick, place or both")
     args.kinds = kinds
+    if args.data is not None:
+        input_file("--data", args.data)
+    if args.json is not None:
+        output_file("--json", args.json)
     try:
         paths = checkpoint_paths(args.checkpoint, kinds)
-    except FileNotFoundError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    policy = Policy.from_checkpoints(pick=paths.get("pick"), place=paths.get("place"), seed=args.seed,
-                                     device=args.device)
+        policy = Policy.from_checkpoints(pick=paths.get("pick"), place=paths.get("place"), seed=args.seed,
+                                         device=args.device)
+    except (FileNotFoundError, CheckpointError, ValueError) as e:
+        raise UsageError(f"--checkpoint: {e}") from None
     if policy.gripper is not None:  # the pick checkpoint's canonical gripper cloud and its held positions
         g_points = torch.as_tensor(policy.gripper["points"]).double()
         g_hold = torch.as_tensor(policy.gripper["hold"]).double()
@@ -348,7 +367,7 @@ def main(args: Args) -> int:
     t0 = time.perf_counter()
     results = evaluate(policy, obs, args, g_points, g_hold)
     wall = time.perf_counter() - t0
-    steps = {k: args.steps or getattr(policy, f"{k}_model").cfg.sample_steps for k in kinds}
+    steps = {k: args.flow_steps or getattr(policy, f"{k}_model").cfg.sample_steps for k in kinds}
     where = f"{args.data} (pick samples)" if args.data else f"held-out {ENV_ID} seeds {args.seed}-{args.seed + args.runs - 1}"
     header = (f"{ENV_ID} pick-part ablation: {args.runs} runs on {where}; random SO(3) rotation + random "
               f"downsampling (keep {args.keep[0]:.0%}-{args.keep[1]:.0%}); Euler steps "
@@ -372,4 +391,4 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    sys.exit(run(Args, main))

@@ -32,14 +32,10 @@ def main(args: Args) -> int:
     eval_args = run.Args(env_id=args.env_id, policy="imagine", num_episodes=args.num_episodes,
                          json=str(out / "results.json"), video_dir=str(out / "videos"),
                          image_dir=str(out / "images"))
-    rc = run.main(eval_args)
-    videos = sorted((out / "videos" / args.env_id).glob("*.mp4"))
-    images = sorted((out / "images" / args.env_id).glob("*.png"))
-    print(f"\nvideos: {out / 'videos' / args.env_id}/ ({len(videos)} mp4)")
-    print(f"imagination pictures: {out / 'images' / args.env_id}/ ({len(images)} png)")
-    print(f"results: {out / 'results.json'}")
-    return rc
+    return run.main(eval_args)  # (it says where the results, the videos and the pictures went)
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    from ms_imagine.usage import run as run_cli
+
+    sys.exit(run_cli(Args, main))

@@ -22,12 +22,14 @@ import sys
 import time
 import traceback
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import numpy as np
 import tyro
+
+from ms_imagine.usage import INTERRUPTED, UsageError, at_least, input_file, output_dir, output_file
 
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; evaluation seeds start here
 SETTLE_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
@@ -55,8 +57,8 @@ class Args:
     """evaluation runs, each with its own policy seed"""
     policy_seed: int = 0
     """run r samples the flow with seed policy_seed + r"""
-    steps: Optional[int] = None
-    """Euler steps per generation (default: the checkpoint's config)"""
+    flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
+    """Euler steps per generation (default: the checkpoint's config; --steps is a deprecated alias)"""
     reobserve: bool = False
     """render again after the grasp and plan the place from the object as held"""
     candidates: int = 8
@@ -95,10 +97,17 @@ def checkpoint_paths(checkpoint: Optional[str]) -> tuple[Path, Path]:
 
 
 def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int]):
+    """The pick + place Policy of a checkpoint folder; an unreadable or mismatched checkpoint is a UsageError."""
+    from ms_imagine.policy.checkpoint import CheckpointError
     from ms_imagine.policy.policy import Policy
 
-    pick, place = checkpoint_paths(checkpoint)
-    return Policy.from_checkpoints(pick=pick, place=place, seed=seed, steps=steps)
+    try:
+        pick, place = checkpoint_paths(checkpoint)
+        return Policy.from_checkpoints(pick=pick, place=place, seed=seed, steps=steps)
+    except FileNotFoundError as e:
+        raise UsageError(f"--checkpoint: {e}") from None
+    except (CheckpointError, ValueError) as e:  # not a checkpoint, a pick model where the place one belongs, ...
+        raise UsageError(f"--checkpoint: {e}") from None
 
 
 def check_policy_covers(policy, env) -> list[str]:
@@ -129,6 +138,11 @@ def make_env(env_id: str, camera_size: int, video_size: Optional[int] = None):
     video = dict(render_mode="rgb_array", human_render_camera_configs=dict(width=video_size, height=video_size))
     return gym.make(env_id, obs_mode="none", control_mode="pd_joint_pos", reconfiguration_freq=1,
                     camera_size=camera_size, **(video if video_size else {}))
+
+
+def image_root(args: Args) -> Optional[str]:
+    """Where the imagination pictures go: --image-dir, else beside the videos or the JSON."""
+    return args.image_dir or args.video_dir or (str(Path(args.json).parent) if args.json else None)
 
 
 def std_err(values: list[float]) -> float:
@@ -194,7 +208,7 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
         wrapped = SparseVideoRecorder(env, str(Path(args.video_dir) / env_id), every=args.video_every,
                                       save_on_reset=True)
     log = StepLog(wrapped)
-    image_root = args.image_dir or args.video_dir or (str(Path(args.json).parent) if args.json else None)
+    images = image_root(args)
     out = dict(env_id=env_id, policy=args.policy, checkpoint=None, num_episodes=args.num_episodes,
                runs=args.runs, seed=args.seed, episodes=[], warnings=[])
     interrupted = False
@@ -209,7 +223,7 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
             else:
                 policy = policies[r]
                 out["checkpoint"] = {k: v["path"] for k, v in policy.info.items()}
-                agent = ImagineAgent(policy, steps=args.steps, reobserve=args.reobserve, candidates=args.candidates)
+                agent = ImagineAgent(policy, steps=args.flow_steps, reobserve=args.reobserve, candidates=args.candidates)
             episodes = []
             bar = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True, disable=args.quiet)
             for i in bar:
@@ -218,7 +232,7 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
                     for w in check_policy_covers(policy, env):
                         warnings.warn(w)
                         out["warnings"].append(w)
-                img = (Path(image_root) / env_id / f"run{r}_seed{args.seed + i}.png") if image_root and args.policy != "expert" else None
+                img = (Path(images) / env_id / f"run{r}_seed{args.seed + i}.png") if images and args.policy != "expert" else None
                 ep = run_episode(env, log, agent, args.seed + i, max_steps, img)
                 ep.update(run=r, episode=i)
                 episodes.append(ep)
@@ -288,28 +302,36 @@ def resolve_env_ids(name: str) -> list[str]:
     if name in TASK_GROUPS:
         return task_ids(name)
     if name not in task_ids():
-        raise SystemExit(f"unknown env id {name!r}; ms-imagine tasks: {', '.join(task_ids())}; "
+        raise UsageError(f"-e: unknown env id {name!r}; ms-imagine tasks: {', '.join(task_ids())}; "
                          f"or a group: all, {', '.join(TASK_GROUPS)}")
     return [name]
 
 
 def main(args: Args) -> int:
+    for flag, value in (("--num-episodes", args.num_episodes), ("--runs", args.runs), ("--flow-steps", args.flow_steps),
+                        ("--candidates", args.candidates), ("--camera-size", args.camera_size),
+                        ("--video-size", args.video_size), ("--video-every", args.video_every)):
+        at_least(flag, value, 1)
     env_ids = resolve_env_ids(args.env_id)
-    if args.num_episodes < 1 or args.runs < 1:
-        raise SystemExit("--num-episodes and --runs must be >= 1")
+    replaced = args.json is not None and Path(args.json).is_file()
+    if args.json is not None:
+        output_file("--json", args.json)
+    for flag, folder in (("--video-dir", args.video_dir), ("--image-dir", args.image_dir)):
+        if folder is not None:
+            output_dir(flag, folder)
     policies = []
     if args.policy == "match":
         if args.data is None:
-            print("error: --policy match needs --data (a training set from `ms-imagine demos convert`)", file=sys.stderr)
-            return 2
-        if not Path(args.data).is_file():
-            print(f"error: --data {args.data}: no such file", file=sys.stderr)
-            return 2
+            raise UsageError("--policy match needs --data (a training set from `ms-imagine demos convert`)")
+        from ms_imagine.dataset import TrainingSetError
         from ms_imagine.policy.match import MatchPolicy
 
-        policies = [MatchPolicy.from_training_set(args.data)] * args.runs
+        try:
+            policies = [MatchPolicy.from_training_set(input_file("--data", args.data))] * args.runs
+        except TrainingSetError as e:
+            raise UsageError(f"--data: {e}") from None
     if args.policy == "imagine":
-        policies = [load_policy(args.checkpoint, args.policy_seed + r, args.steps) for r in range(args.runs)]
+        policies = [load_policy(args.checkpoint, args.policy_seed + r, args.flow_steps) for r in range(args.runs)]
     results = []
     for env_id in env_ids:
         res = evaluate_task(args, env_id, policies)
@@ -323,14 +345,21 @@ def main(args: Args) -> int:
         print_table(results, args.policy)
     if args.json:
         write_json(args.json, results[0] if len(results) == 1 else dict(policy=args.policy, tasks=results))
-        print(f"wrote {args.json}")
+        print(f"wrote {args.json}" + (" (replacing the earlier file)" if replaced else ""))
         if len(results) > 1:
             from ms_imagine.eval.plots import success_bar_chart
 
             png = success_bar_chart(results, args.policy, Path(args.json).with_suffix(".png"))
             print(f"wrote {png}")
-    return 0
+    for label, root, pattern in (("videos", args.video_dir, "*.mp4"), ("imagination pictures", image_root(args), "*.png")):
+        for env_id in env_ids if root is not None else ():
+            found = len(list((Path(root) / env_id).glob(pattern)))
+            if found:
+                print(f"{label}: {Path(root) / env_id}/ ({found} {pattern[2:]})")
+    return INTERRUPTED if any(r["interrupted"] for r in results) else 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    from ms_imagine.usage import run
+
+    sys.exit(run(Args, main))

@@ -1,64 +1,54 @@
 """The `ms-imagine` console script: one subcommand per module, each a tyro `Args` dataclass plus `main(args)`.
 
 Every subcommand also runs on its own as `python -m <module>`; this file only dispatches, importing the chosen
-module lazily so `ms-imagine --help` stays fast.
+module lazily so `ms-imagine --help` stays fast. User mistakes print one line and exit 2 (ms_imagine.usage).
 """
 
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import sys
 
-# subcommand -> module with `Args` and `main(args)`. Commands whose module is not built yet are hidden.
-COMMANDS: dict[str, str] = {
-    "tasks": "ms_imagine.list_tasks",
-    "demos generate": "ms_imagine.demos.generate",
-    "demos convert": "ms_imagine.demos.convert",
-    "train": "ms_imagine.policy.train",
-    "eval": "ms_imagine.eval.run",
-    "eval-pickpart": "ms_imagine.eval.pickpart",
-    "quickstart": "ms_imagine.eval.quickstart",
+# subcommand -> (module with `Args` and `main(args)`, what it does)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "tasks": ("ms_imagine.list_tasks", "list the env ids this package registers"),
+    "demos generate": ("ms_imagine.demos.generate", "record motion-planned expert demos (ManiSkill .h5 + .json)"),
+    "demos convert": ("ms_imagine.demos.convert", "turn demo trajectories into a training set (one sample per key-frame)"),
+    "train": ("ms_imagine.policy.train", "train a pick or a place model on a training set"),
+    "eval": ("ms_imagine.eval.run", "evaluate a policy (imagine, match or expert) on held-out episodes"),
+    "eval-pickpart": ("ms_imagine.eval.pickpart", "the paper's pick-part ablation: rotation and translation errors"),
+    "quickstart": ("ms_imagine.eval.quickstart", "evaluate the shipped policy on a few StackWine-v1 episodes"),
 }
 
 
-def available_commands() -> dict[str, str]:
-    out = {}
-    for name, module in COMMANDS.items():
-        try:
-            found = importlib.util.find_spec(module) is not None
-        except ModuleNotFoundError:
-            found = False
-        if found:
-            out[name] = module
-    return out
-
-
-def _usage(commands: dict[str, str]) -> str:
-    lines = ["usage: ms-imagine <command> [--help] [args...]", "", "commands:"]
-    for name, module in commands.items():
-        lines.append(f"  {name:<16} (python -m {module})")
+def _usage(prefix: str = "") -> str:
+    names = [n for n in COMMANDS if n.startswith(prefix)]
+    head = f"ms-imagine {prefix}".rstrip()
+    lines = [f"usage: {head} <command> [--help] [args...]", "", "commands:"]
+    lines += [f"  {n:<16} {COMMANDS[n][1]}" for n in names]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = available_commands()
     # longest match first, so "demos generate" wins over a hypothetical "demos"
-    for name in sorted(commands, key=lambda n: -len(n.split())):
+    for name in sorted(COMMANDS, key=lambda n: -len(n.split())):
         words = name.split()
         if argv[: len(words)] == words:
-            module = importlib.import_module(commands[name])
-            import tyro
+            from ms_imagine import usage
 
-            args = tyro.cli(module.Args, args=argv[len(words):], prog=f"ms-imagine {name}")
-            result = module.main(args)
-            return int(result) if isinstance(result, int) else 0
+            module = importlib.import_module(COMMANDS[name][0])
+            return usage.run(module.Args, module.main, argv=argv[len(words):], prog=f"ms-imagine {name}")
+    groups = {n.split()[0] for n in COMMANDS if " " in n}
+    if argv and argv[0] in groups:  # "ms-imagine demos": its sub-commands
+        known = argv[1:2] == [] or argv[1] in ("-h", "--help")
+        print(_usage(argv[0] + " "), file=sys.stdout if known else sys.stderr)
+        return 0 if known else 2
     if argv and argv[0] not in ("-h", "--help"):
-        print(f"ms-imagine: unknown command {' '.join(argv[:2])!r}\n", file=sys.stderr)
-        print(_usage(commands), file=sys.stderr)
+        print(f"error: unknown command {' '.join(argv[:2])!r}\n", file=sys.stderr)
+        print(_usage(), file=sys.stderr)
         return 2
-    print(_usage(commands))
+    print(_usage())
     return 0
 
 

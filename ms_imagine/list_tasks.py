@@ -7,7 +7,9 @@ import sys
 from dataclasses import dataclass
 from typing import Optional
 
-import tyro
+import tyro  # noqa: F401 - Args is parsed by tyro (ms_imagine.usage.run)
+
+from ms_imagine.usage import UsageError, run
 
 
 @dataclass
@@ -30,8 +32,7 @@ def main(args: Args) -> int:
     from ms_imagine.tasks.registry import TASK_GROUPS, task_class
 
     if args.group is not None and args.group not in TASK_GROUPS:
-        print(f"error: --group must be one of {', '.join(TASK_GROUPS)}; got {args.group!r}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--group must be one of {', '.join(TASK_GROUPS)}; got {args.group!r}")
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     for env_id in registered_env_ids(args.group):
@@ -45,4 +46,4 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(tyro.cli(Args)))
+    sys.exit(run(Args, main))

@@ -14,6 +14,23 @@ _drop_lazy_specs()
 
 from .base import ImagineTaskEnv, Keyframe  # noqa: E402, F401
 
+
+def _quiet_known_notices() -> None:
+    """ManiSkill logs that it "is not installed with git" whenever a recorder asks for its commit (a pip install
+    never is); nothing to act on, so this package's commands do not show it."""
+    import logging
+
+    from mani_skill.utils.logging_utils import logger
+
+    class _Drop(logging.Filter):
+        def filter(self, record: logging.LogRecord) -> bool:
+            return "not installed with git" not in record.getMessage()
+
+    logger.addFilter(_Drop())
+
+
+_quiet_known_notices()
+
 for _module in _pkgutil.iter_modules(__path__):
     if _module.name != "registry":  # (last: it lists what the others registered)
         _importlib.import_module(f"{__name__}.{_module.name}")

@@ -220,6 +220,8 @@ class ImagineTaskEnv(BaseEnv):
         self.camera_size = int(camera_size)
         self.robot_init_qpos_noise = robot_init_qpos_noise
         self.instruction: list[str] = []
+        if "render_backend" not in kwargs and not torch.cuda.is_available():
+            kwargs["render_backend"] = "cpu"  # what ManiSkill falls back to anyway, without its warning
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # ----------------------------------------------------------------------------------------------- sensors

@@ -12,7 +12,7 @@ def phone_demos(tmp_path_factory):
     from ms_imagine.demos import generate as G
 
     root = tmp_path_factory.mktemp("demos")
-    rc = G.main(G.Args(env_id=DEMO_ENV, num_demos=2, seed=0, record_dir=str(root), camera_size=CAMERA_SIZE, quiet=True))
+    rc = G.main(G.Args(env_id=DEMO_ENV, num_demos=2, seed=0, output_dir=str(root), camera_size=CAMERA_SIZE, quiet=True))
     assert rc == 0
     return G.output_paths(str(root), DEMO_ENV)
 

@@ -14,6 +14,7 @@ import pytest
 from ms_imagine.dataset import read_training_set
 from ms_imagine.demos import convert as C
 from ms_imagine.demos import generate as G
+from ms_imagine.usage import UsageError
 
 from .conftest import CAMERA_SIZE, DEMO_ENV as ENV_ID
 
@@ -168,7 +169,7 @@ def test_convert_diverged_episode(demos, tmp_path):
 
 
 def test_generate_unknown_env_id():
-    with pytest.raises(SystemExit, match="unknown env id"):
+    with pytest.raises(UsageError, match="unknown env id"):
         G.main(G.Args(env_id="NoSuchTask-v9", num_demos=1))
 
 
@@ -187,7 +188,7 @@ CHAIRS = "StackThreeChairs-v1"
 def chairs(tmp_path_factory):
     """1 recorded StackThreeChairs-v1 demo (two cycles) and its training set."""
     root = tmp_path_factory.mktemp("chairs")
-    rc = G.main(G.Args(env_id=CHAIRS, num_demos=1, seed=0, record_dir=str(root), camera_size=CAMERA_SIZE, quiet=True))
+    rc = G.main(G.Args(env_id=CHAIRS, num_demos=1, seed=0, output_dir=str(root), camera_size=CAMERA_SIZE, quiet=True))
     assert rc == 0
     h5, js = G.output_paths(str(root), CHAIRS)
     out = root / "chairs.h5"

@@ -6,6 +6,7 @@ import json
 import pytest
 
 from ms_imagine.eval import run as R
+from ms_imagine.usage import UsageError
 
 JSON_KEYS = {"env_id", "policy", "checkpoint", "num_episodes", "runs", "success_once", "success_at_end", "std_err",
              "episodes", "episode_len"}
@@ -57,7 +58,7 @@ def test_planner_failure_is_counted_not_raised(tmp_path, monkeypatch):
 
 
 def test_unknown_env_id_is_a_clear_error(tmp_path):
-    with pytest.raises(SystemExit, match="unknown env id 'Nope-v1'"):
+    with pytest.raises(UsageError, match="unknown env id 'Nope-v1'"):
         R.main(_args(tmp_path, env_id="Nope-v1"))
 
 
@@ -75,7 +76,7 @@ def test_imagine_policy_end_to_end_with_tiny_checkpoint(phone_training_set, tmp_
     for kind in ("pick", "place"):
         T.main(T.Args(data=[phone_training_set], kind=kind, config="cpu", steps=10, out=ckpt / kind, quiet=True,
                       checkpoint_every=10))
-    args = _args(tmp_path, env_id="PhoneOnBase-v1", policy="imagine", checkpoint=str(ckpt), steps=5,
+    args = _args(tmp_path, env_id="PhoneOnBase-v1", policy="imagine", checkpoint=str(ckpt), flow_steps=5,
                  image_dir=str(tmp_path / "img"))
     assert R.main(args) == 0
     data = json.loads((tmp_path / "out.json").read_text())

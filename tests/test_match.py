@@ -69,9 +69,11 @@ def test_a_match_on_a_training_episode_reproduces_its_keyframes(phone_training_s
         np.testing.assert_allclose(im.pose, im.motion @ tcp)
 
 
-def test_eval_match_needs_its_data(tmp_path, capsys):
+def test_eval_match_needs_its_data(tmp_path):
     from ms_imagine.eval import run as R
+    from ms_imagine.usage import UsageError
 
-    assert R.main(R.Args(env_id="PhoneOnBase-v1", policy="match", num_episodes=1, quiet=True)) == 2
-    assert "--policy match needs --data" in capsys.readouterr().err
-    assert R.main(R.Args(env_id="PhoneOnBase-v1", policy="match", data=str(tmp_path / "no.h5"), quiet=True)) == 2
+    with pytest.raises(UsageError, match="--policy match needs --data"):
+        R.main(R.Args(env_id="PhoneOnBase-v1", policy="match", num_episodes=1, quiet=True))
+    with pytest.raises(UsageError, match="--data .*no such file"):
+        R.main(R.Args(env_id="PhoneOnBase-v1", policy="match", data=str(tmp_path / "no.h5"), quiet=True))

@@ -46,7 +46,7 @@ def test_metric_zero_for_a_perfect_prediction_and_known_perturbations():
     rot, trans = P.rigid_error(shifted, X)
     assert rot == pytest.approx(0.0, abs=1e-6) and trans == pytest.approx(0.012, abs=1e-9)
     # the symmetric gripper's twin (180 deg about the approach axis) is the same grasp only when asked
-    twin = P._TWIN @ X
+    twin = torch.diag(torch.tensor(P._TWIN_DIAG, dtype=X.dtype)) @ X
     assert P.rigid_error(twin, X)[0] == pytest.approx(180.0, abs=1e-4)
     assert P.rigid_error(twin, X, symmetric=True) == pytest.approx((0.0, 0.0), abs=1e-6)
 
@@ -120,7 +120,7 @@ def test_cli_end_to_end_on_a_training_set(tiny, tmp_path):
 def test_cli_on_held_out_episodes(tiny, tmp_path):
     _, ck = tiny
     out = tmp_path / "res.json"
-    rc = P.main(P.Args(checkpoint=str(ck), runs=2, json=str(out), camera_size=48, steps=2, quiet=True))
+    rc = P.main(P.Args(checkpoint=str(ck), runs=2, json=str(out), camera_size=48, flow_steps=2, quiet=True))
     assert rc == 0
     res = json.loads(out.read_text())
     _check_keys(res, 2)
@@ -128,10 +128,12 @@ def test_cli_on_held_out_episodes(tiny, tmp_path):
     assert all(e["instruction"].startswith("grasp the ") for e in res["place"]["per_run"])
 
 
-def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
-    assert P.main(P.Args(checkpoint=str(tmp_path / "nothing"), runs=1)) == 2
-    assert "no pick-part checkpoint folder" in capsys.readouterr().err
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    from ms_imagine.usage import UsageError
+
+    with pytest.raises(UsageError, match="no pick-part checkpoint folder"):
+        P.main(P.Args(checkpoint=str(tmp_path / "nothing"), runs=1))
     (tmp_path / "only_pick").mkdir()
     (tmp_path / "only_pick" / "pick.pt").write_bytes(b"")
-    assert P.main(P.Args(checkpoint=str(tmp_path / "only_pick"), runs=1)) == 2
-    assert "no place checkpoint" in capsys.readouterr().err
+    with pytest.raises(UsageError, match="no place checkpoint"):
+        P.main(P.Args(checkpoint=str(tmp_path / "only_pick"), runs=1))

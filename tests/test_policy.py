@@ -34,6 +34,7 @@ from ms_imagine.policy.frames import pca_frame
 from ms_imagine.policy.language import ClipTextEncoder, HashedTextEncoder, LanguageEncoder
 from ms_imagine.policy.pvcnn import devoxelize, voxelize
 from ms_imagine.policy.train import Args, main as train_main
+from ms_imagine.usage import UsageError
 
 torch.set_num_threads(1)  # the machine's 2 cores are shared; small ops are faster on one thread anyway
 
@@ -507,13 +508,13 @@ def test_train_cli_resume_and_policy(tmp_path, toy_pick, toy_place):
     assert args.data == [toy_pick, toy_pick]
     r = train_main(args)
     assert r["step"] == 3 and Path(r["model"]).is_file()
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(UsageError, match="--resume"):
         train_main(args)
     r = train_main(dataclasses.replace(args, steps=5, resume=True))
     ckpt = load_checkpoint(r["checkpoint"])
     assert ckpt["step"] == 5 and ckpt["data_summary"]["num_samples"] == 24 and "optimizer" in ckpt
     assert ckpt["data_summary"]["env_ids"] == {"Toy-v1": 24}  # the file was given twice
-    with pytest.raises(ConfigMismatchError, match="encoder"):
+    with pytest.raises(UsageError, match="--resume: .* differs .* encoder"):  # a user mistake: one line
         train_main(dataclasses.replace(args, steps=6, resume=True, config="paper"))
     rp = train_main(Args(data=[toy_place], kind="place", steps=2, out=tmp_path / "place", batch_size=2, num_points=64,
                          quiet=True))

@@ -91,7 +91,9 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     try:
         ckpt = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # unpickling errors come in many types
-        raise CheckpointError(f"{p}: not a loadable checkpoint ({type(e).__name__}: {e})") from e
+        # (in our own words: PyTorch's message advises weights_only=False, which would run arbitrary code)
+        raise CheckpointError(f"{p}: not a loadable checkpoint (a torch file of tensors and plain data; "
+                              f"torch.load raised {type(e).__name__})") from e
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not an ms-imagine policy checkpoint (format={ckpt.get('format') if isinstance(ckpt, dict) else None!r})")
     if ckpt.get("version") != VERSION:

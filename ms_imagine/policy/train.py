@@ -6,7 +6,8 @@
 Every step draws a fresh uniform SO(3) rotation of each input cloud (the Dataset), a batch of samples (with
 replacement), noise and times; AdamW with linear warm-up and the config's schedule.  DIR/checkpoint.pt (weights,
 optimizer, RNG: for --resume) is written atomically every --checkpoint-every steps and at the end, and DIR/model.pt
-(weights, config and data summary only: what Policy and evaluation load) at the end.
+(weights, config and data summary only: what Policy and evaluation load) at the end; DIR/metrics.jsonl gets a line
+(step, loss, lr, step time) every 10 steps. Ctrl-C saves the steps done (resume with --resume) and exits 130.
 """
 
 from __future__ import annotations
@@ -20,17 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-import torch
 import tyro
-from torch.utils.data import DataLoader, RandomSampler
-from tqdm import tqdm
 
-from ms_imagine.dataset import ImagineDataset
-
-from .checkpoint import check_config, load_checkpoint, save_checkpoint
-from .config import ImagineConfig, get_config
-from .model import ImaginationModel
-from .policy import auto_device
+from ms_imagine.usage import UsageError, at_least, input_file, output_dir
 
 __all__ = ["Args", "main", "lr_at", "collate"]
 
@@ -80,7 +73,7 @@ class Args:
     """No progress bar."""
 
 
-def lr_at(cfg: ImagineConfig, step: int, total: int, base_lr: float) -> float:
+def lr_at(cfg, step: int, total: int, base_lr: float) -> float:
     """Learning rate at `step` (0-based) of a run of `total` steps: linear warm-up, then the config's schedule."""
     if cfg.warmup_steps and step < cfg.warmup_steps:
         return base_lr * (step + 1) / cfg.warmup_steps
@@ -95,6 +88,8 @@ def lr_at(cfg: ImagineConfig, step: int, total: int, base_lr: float) -> float:
 
 
 def collate(items: list[dict]) -> dict:
+    import torch
+
     out = {k: torch.stack([it[k] for it in items]) for k in ("pa", "pb", "target", "rot_a", "rot_b", "frame_a",
                                                                "frame_b")}
     out["text"] = [it["text"] for it in items]
@@ -109,8 +104,35 @@ def _dist_env() -> tuple[int, int, int] | None:
     return None
 
 
+def _check(args: Args) -> None:
+    """Every user mistake that can be seen before the data is read."""
+    for flag, value, low in (("--steps", args.steps, 1), ("--batch-size", args.batch_size, 1),
+                             ("--num-points", args.num_points, 16), ("--checkpoint-every", args.checkpoint_every, 1),
+                             ("--max-minutes", args.max_minutes, 1e-6), ("--num-workers", args.num_workers, 0),
+                             ("--threads", args.threads, 1), ("--lr", args.lr, 1e-12)):
+        at_least(flag, value, low)
+    for p in args.data:
+        input_file("--data", p)
+    output_dir("--out", args.out)
+    if (Path(args.out) / "checkpoint.pt").exists() and not args.resume:
+        raise UsageError(f"--out {args.out} already holds a checkpoint.pt; pass --resume to continue it or choose "
+                         f"another --out")
+
+
 def main(args: Args) -> dict:
     """Train; returns {"checkpoint", "model", "step", "loss", "seconds", "step_seconds"}."""
+    import torch
+    from torch.utils.data import DataLoader, RandomSampler
+    from tqdm import tqdm
+
+    from ms_imagine.dataset import ImagineDataset, TrainingSetError
+
+    from .checkpoint import CheckpointError, check_config, load_checkpoint, save_checkpoint
+    from .config import ConfigMismatchError, ImagineConfig, get_config
+    from .model import ImaginationModel
+    from .policy import auto_device
+
+    _check(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     dist = _dist_env()
@@ -139,38 +161,45 @@ def main(args: Args) -> dict:
     for item in args.set:
         key, sep, value = item.partition("=")
         if not sep:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
         try:
             overrides[key] = json.loads(value)
         except json.JSONDecodeError:
             overrides[key] = value  # a bare string
     unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(ImagineConfig)})
     if unknown:
-        raise ValueError(f"--set: unknown config fields {unknown}")
-    cfg = get_config(args.config, **overrides)
+        raise UsageError(f"--set: unknown config fields {unknown}")
+    try:
+        cfg = get_config(args.config, **overrides)
+    except (ValueError, TypeError) as e:
+        raise UsageError(f"--set / --config: {e}") from None
 
     out = Path(args.out)
     ckpt_path, model_path = out / "checkpoint.pt", out / "model.pt"
     resume = None
     if args.resume and ckpt_path.is_file():
-        resume = load_checkpoint(ckpt_path)
-        saved = ImagineConfig.from_dict(dict(resume["config"]))
-        check_config(saved, cfg, str(ckpt_path))  # the architecture must match; optimisation settings may change
+        try:
+            resume = load_checkpoint(ckpt_path)
+            saved = ImagineConfig.from_dict(dict(resume["config"]))
+            check_config(saved, cfg, str(ckpt_path))  # the architecture must match; optimisation settings may change
+        except (CheckpointError, ConfigMismatchError) as e:
+            raise UsageError(f"--resume: {e}") from None
         changed = saved.diff(cfg, ignore=("name",))
         if changed and is_main:
             tqdm.write(f"resuming with changed settings: {changed}")
         if resume["kind"] != args.kind:
-            raise ValueError(f"{ckpt_path} is a {resume['kind']!r} run; --kind {args.kind} was given")
+            raise UsageError(f"--resume: {ckpt_path} is a {resume['kind']!r} run; --kind {args.kind} was given")
     elif args.resume and is_main:
         tqdm.write(f"--resume: no {ckpt_path} yet; starting from scratch")
-    elif ckpt_path.exists() and not args.resume:
-        raise FileExistsError(f"{ckpt_path} exists; pass --resume to continue it or choose another --out")
 
     torch.manual_seed(args.seed + rank)
-    dataset = ImagineDataset(args.data, args.kind, cfg.num_points, cfg.voxel_size, augment=True,
-                             center_place_target=cfg.center_place_target, sample_kinds=args.samples,
-                             rotate_a=not (args.kind == "pick" and cfg.pick_gripper_canonical),
-                             keep_min=cfg.augment_keep_min)
+    try:
+        dataset = ImagineDataset(args.data, args.kind, cfg.num_points, cfg.voxel_size, augment=True,
+                                 center_place_target=cfg.center_place_target, sample_kinds=args.samples,
+                                 rotate_a=not (args.kind == "pick" and cfg.pick_gripper_canonical),
+                                 keep_min=cfg.augment_keep_min)
+    except (TrainingSetError, FileNotFoundError) as e:  # not a training set, or no samples of this --kind
+        raise UsageError(f"--data: {e}") from None
     summary = dataset.summary()
     gripper, tcp_in_gripper = None, None
     if args.kind == "pick":
@@ -221,40 +250,57 @@ def main(args: Args) -> dict:
     t_steps, n_timed = 0.0, 0
     train_model.train()
     stopped_early = False
-    for batch in loader:
-        if step >= args.steps:
-            break
-        t0 = time.perf_counter()
-        lr = lr_at(cfg, step, args.steps, cfg.lr)
-        for group in opt.param_groups:
-            group["lr"] = lr
-        loss = train_model(batch["pa"].to(device), batch["pb"].to(device), batch["target"].to(device), batch["text"],
-                           frames=(batch["frame_a"].to(device), batch["frame_b"].to(device)) if cfg.dense_frames else None)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
-        step += 1
-        value = float(loss.detach())
-        if not math.isfinite(value):
-            raise FloatingPointError(f"loss became {value} at step {step}; lower --lr")
-        ema = value if ema is None else 0.98 * ema + 0.02 * value
-        if step > 5:  # skip warm-up iterations in the timing
-            t_steps += time.perf_counter() - t0
-            n_timed += 1
-        bar.update(1)
-        if step % 10 == 0 or step == args.steps:
-            bar.set_postfix(loss=f"{ema:.4g}", lr=f"{lr:.2e}")
-        if step % args.checkpoint_every == 0:
-            save()
-        if args.max_minutes is not None and time.perf_counter() - t_start > 60 * args.max_minutes:
-            stopped_early = True
-            break
+    metrics = open(out / "metrics.jsonl", "a") if is_main else None
+    try:
+        for batch in loader:
+            if step >= args.steps:
+                break
+            t0 = time.perf_counter()
+            lr = lr_at(cfg, step, args.steps, cfg.lr)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            loss = train_model(batch["pa"].to(device), batch["pb"].to(device), batch["target"].to(device), batch["text"],
+                               frames=(batch["frame_a"].to(device), batch["frame_b"].to(device)) if cfg.dense_frames else None)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise FloatingPointError(f"loss became {value} at step {step}; lower --lr")
+            ema = value if ema is None else 0.98 * ema + 0.02 * value
+            if step > 5:  # skip warm-up iterations in the timing
+                t_steps += time.perf_counter() - t0
+                n_timed += 1
+            bar.update(1)
+            if step % 10 == 0 or step == args.steps:
+                bar.set_postfix(loss=f"{ema:.4g}", lr=f"{lr:.2e}")
+                if metrics is not None:
+                    metrics.write(json.dumps(dict(step=step, loss=value, loss_ema=ema, lr=lr,
+                                                  step_s=round(time.perf_counter() - t0, 4))) + "\n")
+                    metrics.flush()
+            if step % args.checkpoint_every == 0:
+                save()
+            if args.max_minutes is not None and time.perf_counter() - t_start > 60 * args.max_minutes:
+                stopped_early = True
+                break
+    except KeyboardInterrupt:
+        bar.close()
+        save()
+        if is_main:
+            tqdm.write(f"interrupted at step {step}: {ckpt_path} holds it; continue with --resume")
+        raise
+    finally:
+        if metrics is not None:
+            metrics.close()
     bar.close()
     save(final=True)
-    if is_main and stopped_early:
-        tqdm.write(f"stopped after {args.max_minutes} min at step {step}")
+    if is_main:
+        if stopped_early:
+            tqdm.write(f"stopped after {args.max_minutes} min at step {step}")
+        tqdm.write(f"wrote {model_path} (step {step}, loss {ema:.4g}), {ckpt_path} and {out / 'metrics.jsonl'}")
     if dist:
         import torch.distributed as tdist
 
@@ -264,7 +310,8 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    result = main(tyro.cli(Args))
-    if _dist_env() is None or _dist_env()[0] == 0:
-        print(f"done: step {result['step']}, loss {result['loss']:.4g}, {result['seconds']:.0f} s "
-              f"({result['step_seconds'] * 1000:.0f} ms/step); model: {result['model']}")
+    import sys
+
+    from ms_imagine.usage import run
+
+    sys.exit(run(Args, main))

@@ -1,0 +1,202 @@
+"""How the commands treat a user: bad arguments fail at once with one line and exit 2, output locations are checked
+before any work, Ctrl-C keeps finished work and exits 130, nothing is overwritten silently, and the names fit
+ManiSkill's. Each command runs in a subprocess, as a user would run it."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+CLI = str(Path(sys.executable).parent / "ms-imagine")
+
+
+def run(*args, timeout=300):
+    return subprocess.run([CLI, *map(str, args)], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "CI": "true"})
+
+
+def assert_usage_error(out, *words):
+    """Exit 2, one line on stderr naming the flag, no traceback."""
+    assert out.returncode == 2, (out.returncode, out.stdout[-800:], out.stderr[-800:])
+    lines = [line for line in out.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), out.stderr
+    assert "Traceback" not in out.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def a_file(tmp_path_factory):
+    f = tmp_path_factory.mktemp("usage") / "plain.txt"
+    f.write_text("not a folder")
+    return f
+
+
+# ---------------------------------------------------------------------------------------------------- numbers
+@pytest.mark.parametrize("steps", ["0", "-5"])
+def test_train_refuses_a_step_count_below_one(steps, phone_training_set, tmp_path):
+    out = run("train", "--data", phone_training_set, "--steps", steps, "--out", tmp_path / "ck")
+    assert_usage_error(out, "--steps", ">= 1")
+    assert not (tmp_path / "ck" / "model.pt").exists()
+
+
+@pytest.mark.parametrize("flag,value", [("--flow-steps", "-1"), ("--flow-steps", "0"), ("--steps", "0"),
+                                        ("--candidates", "0"), ("-n", "0"), ("--runs", "0")])
+def test_eval_refuses_counts_below_one(flag, value):
+    out = run("eval", "-e", "PhoneOnBase-v1", flag, value)
+    assert_usage_error(out, ">= 1")
+
+
+def test_unknown_env_id_names_the_choices():
+    assert_usage_error(run("eval", "-e", "Nope-v1", "--policy", "expert"), "-e", "PhoneOnBase-v1", "rlbench")
+    assert_usage_error(run("demos", "generate", "-e", "Nope-v1"), "-e", "Nope-v1")
+
+
+# ---------------------------------------------------------------------------------------------------- outputs
+def test_train_checks_its_output_folder_first(phone_training_set, a_file):
+    t0 = time.time()
+    out = run("train", "--data", phone_training_set, "--steps", "100000", "--out", a_file / "ck")
+    assert_usage_error(out, "--out", "is a file")
+    assert time.time() - t0 < 30  # (not after 100000 steps)
+
+
+def test_convert_checks_its_output_before_rendering(phone_demos, a_file):
+    assert_usage_error(run("demos", "convert", "--traj-path", phone_demos[0], "--out", a_file / "train.h5"),
+                       "--out", "is a file")
+
+
+def test_convert_does_not_overwrite_silently(phone_demos, phone_training_set):
+    assert_usage_error(run("demos", "convert", "--traj-path", phone_demos[0], "--out", phone_training_set),
+                       "--out", "--overwrite")
+
+
+def test_eval_checks_its_json_before_the_first_episode(a_file):
+    assert_usage_error(run("eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "--json", a_file / "r.json"),
+                       "--json", "is a file")
+
+
+# ---------------------------------------------------------------------------------------------------- inputs
+def test_missing_and_unreadable_inputs_are_one_line(tmp_path, phone_training_set):
+    garbage = tmp_path / "garbage.h5"
+    garbage.write_bytes(b"\x00not hdf5")
+    assert_usage_error(run("train", "--data", tmp_path / "none.h5", "--out", tmp_path / "a"), "--data", "no such file")
+    assert_usage_error(run("train", "--data", garbage, "--out", tmp_path / "b"), "--data", "HDF5")
+    assert_usage_error(run("eval", "--checkpoint", tmp_path / "no_such_dir"), "--checkpoint", "no pick checkpoint")
+    ck = tmp_path / "bad_ck"
+    ck.mkdir()
+    (ck / "pick.pt").write_bytes(b"garbage")
+    (ck / "place.pt").write_bytes(b"garbage")
+    out = run("eval", "--checkpoint", ck)
+    assert_usage_error(out, "--checkpoint", "not a loadable checkpoint")
+    assert "weights_only" not in out.stderr
+
+
+def test_pick_and_place_checkpoints_swapped(tmp_path):
+    from ms_imagine.eval.run import CHECKPOINT_DIR
+
+    ck = tmp_path / "swapped"
+    ck.mkdir()
+    (ck / "pick.pt").symlink_to(CHECKPOINT_DIR / "place.pt")
+    (ck / "place.pt").symlink_to(CHECKPOINT_DIR / "pick.pt")
+    assert_usage_error(run("eval", "--checkpoint", ck), "--checkpoint", "place")
+
+
+# ---------------------------------------------------------------------------------------------------- finished work
+def _sigint_after_first_demo(cmd: list, partial_glob: str, root: Path, timeout: float = 240):
+    """Start ``cmd``, wait until a demo is finished (its json record written), then Ctrl-C it."""
+    proc = subprocess.Popen([CLI, *map(str, cmd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "CI": "true"})
+    t0 = time.time()
+    while time.time() - t0 < timeout and proc.poll() is None:
+        parts = list(root.rglob(partial_glob))
+        if parts and json.loads(parts[0].read_text() or "{}").get("episodes"):
+            break
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    return proc.returncode, out, err
+
+
+def _episodes(root: Path, env_id: str) -> list:
+    import h5py
+
+    base = root / env_id / "motionplanning" / "trajectory"
+    episodes = json.loads(base.with_suffix(".json").read_text())["episodes"]
+    with h5py.File(base.with_suffix(".h5"), "r") as f:
+        assert sorted(f.keys()) == sorted(f"traj_{e['episode_id']}" for e in episodes)  # a valid pair
+    return episodes
+
+
+def test_generate_keeps_the_demos_finished_before_ctrl_c_and_never_overwrites_silently(tmp_path):
+    env_id, root = "PickPart-v1", tmp_path / "demos"
+    rc, _, err = _sigint_after_first_demo(["demos", "generate", "-e", env_id, "-n", "50", "--output-dir", root,
+                                           "--quiet"], "part0.json", root)
+    assert rc == 130, err
+    kept = _episodes(root, env_id)
+    assert 1 <= len(kept) < 50 and all("keyframes" in e for e in kept)
+    assert not list(root.rglob(".trajectory.partial-*"))  # no leftovers
+    # an existing output needs --append or --overwrite
+    assert_usage_error(run("demos", "generate", "-e", env_id, "-n", "1", "--output-dir", root), "--append",
+                       "--overwrite")
+    out = run("demos", "generate", "-e", f"ms_imagine:{env_id}", "-n", "1", "--output-dir", root, "--append",
+              "--quiet")
+    assert out.returncode == 0, out.stderr
+    appended = _episodes(root, env_id)
+    assert len(appended) == len(kept) + 1
+    assert len({e["episode_seed"] for e in appended}) == len(appended)  # a seed it had is not recorded again
+    out = run("demos", "generate", "-e", env_id, "-n", "1", "--output-dir", root, "--overwrite", "--quiet")
+    assert out.returncode == 0, out.stderr
+    assert len(_episodes(root, env_id)) == 1
+
+
+def test_interrupted_eval_keeps_its_episodes_and_exits_130(tmp_path):
+    js = tmp_path / "r.json"
+    proc = subprocess.Popen([CLI, "eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "-n", "20", "--quiet",
+                             "--json", str(js)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(25)  # start-up and an episode or two
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    data = json.loads(js.read_text())
+    assert data["interrupted"] and len(data["episodes"]) < 20
+
+
+# ---------------------------------------------------------------------------------------------------- names, help
+def test_help_is_one_line_per_command_and_fast():
+    t0 = time.time()
+    out = run("--help")
+    assert time.time() - t0 < 2.0
+    from ms_imagine.cli import COMMANDS
+
+    lines = [line for line in out.stdout.splitlines() if line.startswith("  ")]
+    assert len(lines) == len(COMMANDS) and all(len(line.split()) > 3 for line in lines)
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "demos generate", "demos convert", "eval-pickpart", "tasks"])
+def test_subcommand_help_starts_fast(command):
+    t0 = time.time()
+    out = run(*command.split(), "--help")
+    assert out.returncode == 0, out.stderr
+    assert time.time() - t0 < 2.0
+
+
+def test_demos_lists_its_subcommands():
+    out = run("demos")
+    assert out.returncode == 0 and "demos generate" in out.stdout and "demos convert" in out.stdout
+
+
+def test_output_flags_and_obs_mode_flag():
+    gen, conv, ev = (run(*c.split(), "--help").stdout for c in ("demos generate", "demos convert", "eval"))
+    assert "--output-dir" in gen and "--out" in conv and "--flow-steps" in ev
+    assert " -o " not in gen and " -o " not in conv  # -o is the obs mode, as in ManiSkill's tools
+
+
+def test_no_cpu_only_warnings():
+    out = run("tasks")
+    assert out.returncode == 0
+    assert "sapien_cuda" not in out.stderr and "not installed with git" not in out.stderr
