@@ -59,6 +59,8 @@ class Args:
     """run r samples the flow with seed policy_seed + r"""
     flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
     """Euler steps per generation (default: the checkpoint's config; --steps is a deprecated alias)"""
+    refine: Literal["none", "icp"] = "none"
+    """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one"""
     reobserve: bool = False
     """render again after the grasp and plan the place from the object as held"""
     candidates: int = 8
@@ -96,14 +98,14 @@ def checkpoint_paths(checkpoint: Optional[str]) -> tuple[Path, Path]:
     return found[0], found[1]
 
 
-def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int]):
+def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int], refine: str = "none"):
     """The pick + place Policy of a checkpoint folder; an unreadable or mismatched checkpoint is a UsageError."""
     from ms_imagine.policy.checkpoint import CheckpointError
     from ms_imagine.policy.policy import Policy
 
     try:
         pick, place = checkpoint_paths(checkpoint)
-        return Policy.from_checkpoints(pick=pick, place=place, seed=seed, steps=steps)
+        return Policy.from_checkpoints(pick=pick, place=place, seed=seed, steps=steps, refine=refine)
     except FileNotFoundError as e:
         raise UsageError(f"--checkpoint: {e}") from None
     except (CheckpointError, ValueError) as e:  # not a checkpoint, a pick model where the place one belongs, ...
@@ -331,7 +333,8 @@ def main(args: Args) -> int:
         except TrainingSetError as e:
             raise UsageError(f"--data: {e}") from None
     if args.policy == "imagine":
-        policies = [load_policy(args.checkpoint, args.policy_seed + r, args.flow_steps) for r in range(args.runs)]
+        policies = [load_policy(args.checkpoint, args.policy_seed + r, args.flow_steps, args.refine)
+                    for r in range(args.runs)]
     results = []
     for env_id in env_ids:
         res = evaluate_task(args, env_id, policies)

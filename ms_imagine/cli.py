@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demos convert": ("ms_imagine.demos.convert", "turn demo trajectories into a training set (one sample per key-frame)"),
     "train": ("ms_imagine.policy.train", "train a pick or a place model on a training set"),
     "eval": ("ms_imagine.eval.run", "evaluate a policy (imagine, match or expert) on held-out episodes"),
+    "eval-poses": ("ms_imagine.eval.poses", "the fast proxy: predicted key-frame poses against held-out demos"),
     "eval-pickpart": ("ms_imagine.eval.pickpart", "the paper's pick-part ablation: rotation and translation errors"),
     "quickstart": ("ms_imagine.eval.quickstart", "evaluate the shipped policy on a few StackWine-v1 episodes"),
 }

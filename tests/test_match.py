@@ -77,3 +77,41 @@ def test_eval_match_needs_its_data(tmp_path):
         R.main(R.Args(env_id="PhoneOnBase-v1", policy="match", num_episodes=1, quiet=True))
     with pytest.raises(UsageError, match="--data .*no such file"):
         R.main(R.Args(env_id="PhoneOnBase-v1", policy="match", data=str(tmp_path / "no.h5"), quiet=True))
+
+
+def test_icp_refinement_pulls_a_perturbed_fit_onto_the_imagined_cloud():
+    """Policy(refine="icp"): a Kabsch fit 3 deg / 5 mm off is refined to within 0.5 deg / 1 mm of the motion that
+    carries the observed cloud onto the imagined one."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from ms_imagine.policy.policy import Policy
+
+    pts = _l_shape(1500)
+    R, t = Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix(), np.array([0.01, -0.02, 0.03])
+    imagined = pts @ R.T + t
+    off = Rotation.from_euler("z", 3, degrees=True).as_matrix()
+    T0 = np.eye(4)
+    T0[:3, :3], T0[:3, 3] = off @ R, t + 0.005
+    T = Policy._refined(SimpleNamespace(refine="icp"), torch.from_numpy(pts)[None], torch.from_numpy(imagined)[None],
+                        torch.from_numpy(T0)[None])[0].numpy()
+    assert _angle_deg(T[:3, :3] @ R.T) < 0.5 and np.linalg.norm(T[:3, 3] - t) < 0.001
+    unrefined = Policy._refined(SimpleNamespace(refine="none"), None, None, torch.from_numpy(T0)[None])[0].numpy()
+    np.testing.assert_array_equal(unrefined, T0)
+
+
+def test_eval_poses_scores_the_match_policy_on_its_own_demos_near_zero(phone_training_set, tmp_path):
+    """The proxy's math: predicting a demo's key-frames from that demo's clouds, by registration to the same demos,
+    gives (near) zero error on every key-frame kind."""
+    import json
+
+    from ms_imagine.eval import poses as E
+
+    out = tmp_path / "poses.json"
+    assert E.main(E.Args(data=str(phone_training_set), policy="match", demos=str(phone_training_set), limit=3,
+                         json=str(out))) == 0
+    data = json.loads(out.read_text())
+    assert {r["kind"] for r in data["samples"]} == {"pick", "preplace", "place"}
+    for r in data["samples"]:
+        assert r["rot_deg"] < 1.0 and r["trans_cm"] < 0.2 and r["chamfer_mm"] < 2.0, r

@@ -81,7 +81,12 @@ class Policy:
     def __init__(self, pick: ImaginationModel | None = None, place: ImaginationModel | None = None, *,
                  gripper: dict | None = None, tcp_in_gripper: torch.Tensor | np.ndarray | None = None,
                  steps: int | None = None, voxel_size: float | None = None, seed: int = 0,
-                 device: str | torch.device = "auto", info: dict | None = None) -> None:
+                 device: str | torch.device = "auto", info: dict | None = None, refine: str = "none") -> None:
+        """refine: "none" (the Kabsch fits of the imagined cloud) or "icp": each fit then refined by registering the
+        observed cloud onto the imagined one (small_gicp GICP started from the fit; ms_imagine.point_registration)."""
+        if refine not in ("none", "icp"):
+            raise ValueError(f"refine={refine!r}: must be 'none' or 'icp'")
+        self.refine = refine
         if pick is None and place is None:
             raise ValueError("Policy needs a pick model, a place model, or both")
         if pick is not None and pick.kind != "pick":
@@ -105,7 +110,7 @@ class Policy:
     @classmethod
     def from_checkpoints(cls, pick: str | os.PathLike | None = None, place: str | os.PathLike | None = None, *,
                          steps: int | None = None, seed: int = 0, device: str | torch.device = "auto",
-                         config_overrides: dict | None = None) -> "Policy":
+                         config_overrides: dict | None = None, refine: str = "none") -> "Policy":
         """Load a picker and / or a placer (files or training output folders)."""
         models, info, gripper, tcp = {}, {}, None, None
         for kind, path in (("pick", pick), ("place", place)):
@@ -120,7 +125,7 @@ class Policy:
                 if gripper is None:
                     raise ValueError(f"{ckpt['path']}: pick checkpoint without the canonical gripper cloud")
         return cls(models.get("pick"), models.get("place"), gripper=gripper, tcp_in_gripper=tcp, steps=steps,
-                   seed=seed, device=device, info=info)
+                   seed=seed, device=device, info=info, refine=refine)
 
     def instructions(self, kind: str) -> list[str]:
         """The conditioning texts the model of `kind` was trained on (from its checkpoint's data summary)."""
@@ -146,6 +151,20 @@ class Policy:
         drawn = [self._prep(model, cloud) for _ in range(k)]
         return (torch.stack([d[0] for d in drawn]), torch.stack([d[1] for d in drawn]), drawn[0][2],
                 torch.stack([d[3] for d in drawn]))
+
+    def _refined(self, observed: torch.Tensor, imagined: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+        """(K, n, 3) observed (centred) and imagined points, (K, 4, 4) Kabsch fits -> the fits, ICP-refined where
+        self.refine is "icp" (GICP from the fit, on 4 mm voxels; ms_imagine.point_registration)."""
+        if self.refine == "none":
+            return T
+        from ms_imagine.point_registration import prepare, register
+
+        out = T.clone()
+        for k in range(T.shape[0]):
+            src = prepare(observed[k].numpy(), 0.004, coarse=False)
+            tgt = prepare(imagined[k].numpy(), 0.004, coarse=False)
+            out[k] = torch.from_numpy(register(src, tgt, starts=[T[k].numpy()], refine=1).T)
+        return out
 
     @staticmethod
     def _ranked(ims: list[Imagination]) -> Imagination:
@@ -193,16 +212,17 @@ class Policy:
         n_a = pa_c.shape[1]
         fa = rigid_fit(pa_c[..., :3].double(), gen[:, :n_a])  # the held gripper: only for the record
         fb = rigid_fit(pb_c[..., :3].double(), gen[:, n_a:])
+        T_bs = self._refined(pb_c[..., :3].double(), gen[:, n_a:], fb.T)
         seconds = time.perf_counter() - t0
         ims = []
         for k in range(candidates):
-            grasp_frame = pick_pose_world(fb.T[k], c_b)  # canonical gripper frame in the world
+            grasp_frame = pick_pose_world(T_bs[k], c_b)  # canonical gripper frame in the world
             pose = grasp_frame @ self.tcp_in_gripper
             world = transform_points(grasp_frame, gen[k])
             pa_w = torch.cat([transform_points(grasp_frame, hold[k]), pa_c[k, :, 3:].double()], 1)
             pb_w = torch.cat([pb_c[k, :, :3].double() + c_b, pb_c[k, :, 3:].double()], 1)
             ims.append(Imagination("pick", pose.numpy(), np.eye(4), gen[k].numpy(), world.numpy(), pa_w.numpy(),
-                                   pb_w.numpy(), fa.T[k].numpy(), fb.T[k].numpy(), float(fa.rmse[k]),
+                                   pb_w.numpy(), fa.T[k].numpy(), T_bs[k].numpy(), float(fa.rmse[k]),
                                    float(fb.rmse[k]), steps, text, seconds))
         return self._ranked(ims)
 
@@ -230,10 +250,12 @@ class Policy:
         n_a = pa_c.shape[1]
         fa = rigid_fit(pa_c[..., :3].double(), gen[:, :n_a])
         fb = rigid_fit(pb_c[..., :3].double(), gen[:, n_a:])
+        T_as = self._refined(pa_c[..., :3].double(), gen[:, :n_a], fa.T)
+        T_bs = self._refined(pb_c[..., :3].double(), gen[:, n_a:], fb.T)
         seconds = time.perf_counter() - t0
         ims = []
         for k in range(candidates):
-            T_a, T_b = fa.T[k], fb.T[k]
+            T_a, T_b = T_as[k], T_bs[k]
             motion = place_motion_world(T_a, T_b, c_a, c_b)
             pose = place_tcp_world(motion, tcp)
             to_world = translation(c_a) @ invert_transform(T_a)  # target frame -> world, through the placement

@@ -1,0 +1,143 @@
+"""`ms-imagine eval-poses`: the fast proxy for success. Each key-frame of held-out demos, predicted from the demo's own
+observed clouds, against the demo's pose: minutes, not the hour a success-rate run takes.
+
+    ms-imagine eval-poses --policy imagine [--checkpoint DIR] --data held_out.h5 [--json out.json]
+    ms-imagine eval-poses --policy match --demos train.h5 --data held_out.h5
+
+For a pick sample the prediction is the grasp: the object as held, X = TCP^-1 (world -> TCP frame), against the
+demo's T_b. For preplace / place it is the object's motion, M, against the demo's T_a^-1 T_b. Three errors per
+key-frame:
+
+- rotation (deg) of the predicted against the true object pose;
+- translation (cm) of the object's centroid;
+- chamfer (mm): the mean distance between the object's points moved by the prediction and by the truth, taken both
+  ways. It is symmetry-aware: a bottle spun about its own axis, which no success check minds, scores near 0.
+
+Held-out demos: `ms-imagine demos generate ... --seed 20000` (a seed range disjoint from the training demos and from
+the evaluation's 10000+), converted with `ms-imagine demos convert`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import numpy as np
+import tyro  # noqa: F401 - Args is parsed by tyro (ms_imagine.usage.run)
+
+from ms_imagine.usage import UsageError, at_least, input_file, output_file, run
+
+__all__ = ["Args", "main", "pose_errors"]
+
+
+@dataclass
+class Args:
+    data: str
+    """held-out training-set file: the key-frames to predict"""
+    policy: Literal["imagine", "match"] = "imagine"
+    """imagine: the Imagination Policy of --checkpoint; match: registration to the demos of --demos"""
+    checkpoint: Optional[str] = None
+    """--policy imagine: folder with pick.pt / place.pt (default: the shipped checkpoints)"""
+    demos: Optional[str] = None
+    """--policy match: the training set whose demos it registers to"""
+    flow_steps: Optional[int] = None
+    """Euler steps per generation (default: the checkpoint's config)"""
+    refine: Literal["none", "icp"] = "none"
+    """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one"""
+    candidates: int = 1
+    """generations per key-frame; the consensus one is scored"""
+    limit: Optional[int] = None
+    """score at most this many samples"""
+    seed: int = 0
+    """policy seed (the flow's noise and point draws)"""
+    json: Optional[str] = None
+    """write per-sample errors and the summary here"""
+
+
+def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.spatial import cKDTree
+
+    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)
+
+
+def pose_errors(T_pred: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> dict:
+    """Errors between two rigid maps of the object ``points`` (n, 3): rotation (deg), centroid translation (cm),
+    chamfer (mm)."""
+    from ms_imagine.geometry import rotation_angle_deg
+
+    moved_p = points @ T_pred[:3, :3].T + T_pred[:3, 3]
+    moved_t = points @ T_true[:3, :3].T + T_true[:3, 3]
+    return dict(rot_deg=float(rotation_angle_deg(T_pred[:3, :3] @ T_true[:3, :3].T)),
+                trans_cm=100 * float(np.linalg.norm(moved_p.mean(0) - moved_t.mean(0))),
+                chamfer_mm=1000 * _chamfer(moved_p, moved_t))
+
+
+def _policy(args: Args):
+    if args.policy == "match":
+        if args.demos is None:
+            raise UsageError("--policy match needs --demos (the training set it registers to)")
+        from ms_imagine.policy.match import MatchPolicy
+
+        return MatchPolicy.from_training_set(input_file("--demos", args.demos))
+    from ms_imagine.eval.run import load_policy
+
+    return load_policy(args.checkpoint, args.seed, args.flow_steps, args.refine)
+
+
+def _summary(rows: list[dict]) -> dict:
+    out = {}
+    for key in sorted({(r["env_id"], r["kind"]) for r in rows}):
+        sel = [r for r in rows if (r["env_id"], r["kind"]) == key]
+        out["/".join(key)] = {m: dict(mean=float(np.mean([r[m] for r in sel])), median=float(np.median([r[m] for r in sel])))
+                             for m in ("rot_deg", "trans_cm", "chamfer_mm")} | {"n": len(sel)}
+    return out
+
+
+def main(args: Args) -> int:
+    from ms_imagine.dataset import TrainingSetError, read_training_set
+    from ms_imagine.geometry import invert_transform
+
+    at_least("--candidates", args.candidates, 1)
+    at_least("--flow-steps", args.flow_steps, 1)
+    at_least("--limit", args.limit, 1)
+    if args.json is not None:
+        output_file("--json", args.json)
+    try:
+        samples, _ = read_training_set(input_file("--data", args.data))
+    except TrainingSetError as e:
+        raise UsageError(f"--data: {e}") from None
+    policy = _policy(args)
+    tcp_in_gripper = getattr(policy, "tcp_in_gripper", None)
+    tcp_in_gripper = np.eye(4) if tcp_in_gripper is None else np.asarray(tcp_in_gripper, dtype=np.float64)
+    rows, t0 = [], time.time()
+    for s in samples[: args.limit]:
+        pb = s.pb[:, :3].astype(np.float64)
+        if s.kind == "pick":
+            im = policy.predict_pick(s.pb, s.instruction, steps=args.flow_steps, candidates=args.candidates)
+            pred = invert_transform(im.pose @ invert_transform(tcp_in_gripper))  # world -> canonical gripper frame
+            true = s.Tb.astype(np.float64)
+        else:
+            im = policy.predict_place(s.pa, s.pb, s.instruction, np.eye(4), stage=s.kind, steps=args.flow_steps,
+                                      candidates=args.candidates)
+            pred, true = im.motion, invert_transform(s.Ta.astype(np.float64)) @ s.Tb.astype(np.float64)
+        rows.append(dict(env_id=s.env_id, kind=s.kind, source=s.source, seconds=im.seconds,
+                         **pose_errors(np.asarray(pred, dtype=np.float64), true, pb)))
+    summary = _summary(rows)
+    print(f"{'task / key-frame':<44} {'n':>3} {'rot deg':>14} {'trans cm':>14} {'chamfer mm':>14}   (mean / median)")
+    for key, v in summary.items():
+        print(f"{key:<44} {v['n']:>3} " + " ".join(f"{v[m]['mean']:>6.2f} / {v[m]['median']:<5.2f}"
+                                              for m in ("rot_deg", "trans_cm", "chamfer_mm")))
+    print(f"{len(rows)} key-frames in {time.time() - t0:.0f} s ({np.mean([r['seconds'] for r in rows]):.2f} s each)")
+    if args.json is not None:
+        from ms_imagine.eval.run import write_json
+
+        write_json(args.json, dict(policy=args.policy, data=args.data, checkpoint=args.checkpoint, demos=args.demos,
+                                   summary=summary, samples=rows))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run(Args, main))
