@@ -7,8 +7,9 @@ CLI := .venv/bin/ms-imagine
 setup:
 	@bash setup.sh
 
+# -n auto: one pytest worker per CPU core (pytest-xdist); the simulation tests are single-threaded
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto
 
 quickstart: setup
 	$(CLI) quickstart

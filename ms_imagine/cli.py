@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("ms_imagine.eval.run", "evaluate a policy (imagine, match or expert) on held-out episodes"),
     "eval-poses": ("ms_imagine.eval.poses", "the fast proxy: predicted key-frame poses against held-out demos"),
     "eval-pickpart": ("ms_imagine.eval.pickpart", "the paper's pick-part ablation: rotation and translation errors"),
+    "report": ("ms_imagine.eval.report", "evaluation JSONs -> markdown tables beside the paper's figures"),
     "quickstart": ("ms_imagine.eval.quickstart", "evaluate the shipped policy on a few StackWine-v1 episodes"),
 }
 

@@ -158,7 +158,7 @@ def test_interrupted_eval_keeps_its_episodes_and_exits_130(tmp_path):
     js = tmp_path / "r.json"
     proc = subprocess.Popen([CLI, "eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "-n", "20", "--quiet",
                              "--json", str(js)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(25)  # start-up and an episode or two
+    time.sleep(15)  # start-up and an episode or two
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
@@ -200,3 +200,20 @@ def test_no_cpu_only_warnings():
     out = run("tasks")
     assert out.returncode == 0
     assert "sapien_cuda" not in out.stderr and "not installed with git" not in out.stderr
+
+
+def test_report_turns_evaluation_jsons_into_markdown(tmp_path):
+    from ms_imagine.eval.report import markdown_table
+
+    eps = [dict(success_once=True, wall_s=2.0), dict(success_once=False, failed_stage="preplace", wall_s=4.0)]
+    task = dict(env_id="PhoneOnBase-v1", policy="expert", episodes=eps, success_once=0.5, std_err=0.35,
+                success_at_end=0.5, episode_len=250.0)
+    table = markdown_table(dict(policy="expert", tasks=[task, {**task, "env_id": "StackWine-v1"}]))
+    assert "| phone-on-base | 1/2 | 50.0 +- 35.0 | 50.0 | 250 | 3.0 | preplace 1 | 98.67 |" in table
+    assert "| stack-wine |" in table and "| mean | | 50.0 |" in table
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(task))
+    out = run("report", path)
+    assert out.returncode == 0 and "phone-on-base" in out.stdout
+    (tmp_path / "bad.json").write_text("{}")
+    assert_usage_error(run("report", tmp_path / "bad.json"), "not an evaluation JSON")
