@@ -217,3 +217,22 @@ def test_report_turns_evaluation_jsons_into_markdown(tmp_path):
     assert out.returncode == 0 and "phone-on-base" in out.stdout
     (tmp_path / "bad.json").write_text("{}")
     assert_usage_error(run("report", tmp_path / "bad.json"), "not an evaluation JSON")
+
+
+def test_interrupted_training_saves_the_steps_done_and_exits_130(phone_training_set, tmp_path):
+    out = tmp_path / "ck"
+    proc = subprocess.Popen([CLI, "train", "--data", str(phone_training_set), "--steps", "100000", "--batch-size", "2",
+                             "--num-points", "64", "--out", str(out), "--quiet"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while time.time() - t0 < 120 and not ((out / "metrics.jsonl").is_file() and (out / "metrics.jsonl").read_text()):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "continue with --resume" in err
+    from ms_imagine.policy.checkpoint import load_checkpoint
+
+    assert load_checkpoint(out / "checkpoint.pt")["step"] >= 10  # the steps done are kept
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert steps and steps == sorted(steps)

@@ -16,6 +16,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -290,7 +291,7 @@ def main(args: Args) -> dict:
         bar.close()
         save()
         if is_main:
-            tqdm.write(f"interrupted at step {step}: {ckpt_path} holds it; continue with --resume")
+            tqdm.write(f"interrupted at step {step}: {ckpt_path} holds it; continue with --resume", file=sys.stderr)
         raise
     finally:
         if metrics is not None:
@@ -310,8 +311,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    import sys
-
     from ms_imagine.usage import run
 
     sys.exit(run(Args, main))
