@@ -36,15 +36,13 @@ __all__ = ["MatchPolicy"]
 class _Demo:
     sample: Sample
     text: str
-    pa: Prepared | None = None
-    pb: Prepared | None = None
+    key_a: str  # content hashes of the demo's clouds: an episode's key-frames share its first-frame clouds
+    key_b: str
 
-    def prepared(self, voxel: float) -> tuple[Prepared, Prepared]:
-        if self.pb is None:
-            self.pb = prepare(self.sample.pb, voxel)
-            if self.sample.kind != "pick":
-                self.pa = prepare(self.sample.pa, voxel)
-        return self.pa, self.pb
+
+def _key(cloud) -> str:
+    xyz = np.ascontiguousarray(np.asarray(cloud, dtype=np.float64)[:, :3])
+    return hashlib.sha1(xyz.tobytes()).hexdigest()
 
 
 def _transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
@@ -58,11 +56,13 @@ class MatchPolicy:
                  inlier_dist: float = 0.005, info: dict | None = None) -> None:
         if not samples:
             raise ValueError("MatchPolicy needs at least one demo sample")
-        self.demos = [_Demo(s, conditioning_text(s.kind, s.instruction)) for s in samples]
+        self.demos = [_Demo(s, conditioning_text(s.kind, s.instruction), _key(s.pa), _key(s.pb)) for s in samples]
         self.tcp_in_gripper = np.eye(4) if tcp_in_gripper is None else np.asarray(tcp_in_gripper, dtype=np.float64)
         self.voxel, self.inlier_dist = voxel, inlier_dist
         self.info = info or {}
+        self._clouds: dict[str, Prepared] = {}  # prepared demo clouds, by content
         self._observed: dict[str, Prepared] = {}
+        self._fits: dict[tuple[str, str], Fit] = {}  # (demo cloud, observed cloud) -> registration
 
     @classmethod
     def from_training_set(cls, path: str | os.PathLike, **kw) -> "MatchPolicy":
@@ -81,15 +81,15 @@ class MatchPolicy:
         return sorted({d.text for d in self.demos if d.sample.kind in kinds})
 
     # ------------------------------------------------------------------------------------------------------------
-    def _prepare_observed(self, cloud) -> Prepared:
-        """Observed clouds are prepared once (preplace and place see the same ones)."""
-        xyz = np.ascontiguousarray(np.asarray(cloud, dtype=np.float64)[:, :3])
-        key = hashlib.sha1(xyz.tobytes()).hexdigest()
+    def _prepare_observed(self, cloud) -> str:
+        """An observed cloud is prepared once (an episode's pick, preplace and place see the same ones); its key."""
+        key = _key(cloud)
         if key not in self._observed:
-            if len(self._observed) > 8:
+            if len(self._observed) > 8:  # a new episode: forget the old ones
                 self._observed.clear()
-            self._observed[key] = prepare(xyz, self.voxel)
-        return self._observed[key]
+                self._fits.clear()
+            self._observed[key] = prepare(np.asarray(cloud, dtype=np.float64)[:, :3], self.voxel)
+        return key
 
     def _candidates(self, kind: str, text: str) -> list[_Demo]:
         same_kind = [d for d in self.demos if d.sample.kind == kind]
@@ -97,8 +97,15 @@ class MatchPolicy:
             raise RuntimeError(f"the match policy's demos have no {kind!r} samples")
         return [d for d in same_kind if d.text == text] or same_kind
 
-    def _fit(self, demo_cloud: Prepared, observed: Prepared) -> Fit:
-        return register(demo_cloud, observed, inlier_dist=self.inlier_dist)
+    def _fit(self, demo_key: str, demo_cloud: np.ndarray, observed_key: str) -> Fit:
+        """The registration of a demo cloud onto an observed one, computed once per pair: the three key-frames of a
+        demo episode share its clouds."""
+        if (demo_key, observed_key) not in self._fits:
+            if demo_key not in self._clouds:
+                self._clouds[demo_key] = prepare(demo_cloud, self.voxel)
+            self._fits[demo_key, observed_key] = register(self._clouds[demo_key], self._observed[observed_key],
+                                                          inlier_dist=self.inlier_dist)
+        return self._fits[demo_key, observed_key]
 
     @staticmethod
     def _ranked(ims: list[Imagination], candidates: int) -> Imagination:
@@ -119,7 +126,7 @@ class MatchPolicy:
         ims = []
         for demo in self._candidates("pick", text):
             s = demo.sample
-            fb = self._fit(demo.prepared(self.voxel)[1], obs_b)
+            fb = self._fit(demo.key_b, s.pb, obs_b)
             T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
             grasp_frame = pick_action(T_b)
             pose = grasp_frame @ self.tcp_in_gripper
@@ -148,8 +155,7 @@ class MatchPolicy:
         ims = []
         for demo in self._candidates(stage, text):
             s = demo.sample
-            demo_a, demo_b = demo.prepared(self.voxel)
-            fa, fb = self._fit(demo_a, obs_a), self._fit(demo_b, obs_b)
+            fa, fb = self._fit(demo.key_a, s.pa, obs_a), self._fit(demo.key_b, s.pb, obs_b)
             T_a = s.Ta.astype(np.float64) @ invert_transform(fa.T)
             T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
             motion = place_action(T_a, T_b)
