@@ -595,3 +595,21 @@ def test_torchrun_ddp_two_processes(tmp_path, toy_pick):
     ckpt = load_checkpoint(tmp_path / "ddp" / "checkpoint.pt")
     assert ckpt["step"] == 4 and ckpt["extra"]["world_size"] == 2
     assert not any(k.startswith("module.") for k in ckpt["model"])
+
+
+def test_resume_keeps_the_original_schedule(tmp_path, toy_pick):
+    """A run resumed with another --steps goes on with the learning-rate schedule it started with, and metrics.jsonl
+    has every logged step of both parts."""
+    import json
+
+    from ms_imagine.policy.train import lr_at
+
+    args = Args(data=[toy_pick], kind="pick", steps=10, out=tmp_path / "run", batch_size=2, num_points=64, quiet=True)
+    train_main(args)
+    r = train_main(dataclasses.replace(args, steps=20, resume=True))
+    assert load_checkpoint(r["checkpoint"])["extra"]["schedule_steps"] == 10
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [row["step"] for row in rows] == [10, 20]
+    cfg = get_config("cpu")
+    assert rows[1]["lr"] == pytest.approx(lr_at(cfg, 19, 10, cfg.lr))
+    assert all(row["step_s"] > 0 and np.isfinite(row["loss"]) for row in rows)

@@ -41,7 +41,8 @@ class Args:
     config: Literal["cpu", "paper"] = "cpu"
     """Model preset: "cpu" (small, rotation-invariant by construction) or "paper" (PVCNN, 2048 points)."""
     steps: int = 3000
-    """Total optimisation steps (a resumed run continues up to this number)."""
+    """Total optimisation steps, and the length of the learning-rate schedule (a resumed run continues up to this
+    number on its original schedule)."""
     out: Path = Path("runs/imagine")
     """Output folder for checkpoint.pt and model.pt."""
     resume: bool = False
@@ -210,12 +211,16 @@ def main(args: Args) -> dict:
 
     model = ImaginationModel(cfg, args.kind).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step = 0
+    step, schedule = 0, args.steps  # the schedule's length: a resumed run keeps the original one
     if resume is not None:
         model.load_state_dict(resume["model"])
         if "optimizer" in resume:
             opt.load_state_dict(resume["optimizer"])
         step = int(resume["step"])
+        schedule = int((resume.get("extra") or {}).get("schedule_steps") or args.steps)
+        if schedule != args.steps and is_main:
+            tqdm.write(f"--resume: the learning-rate schedule stays the original run's ({schedule} steps); "
+                       f"training stops at --steps {args.steps}")
         rng = resume.get("rng") or {}
         if f"cpu_{rank}" in rng:
             torch.set_rng_state(rng[f"cpu_{rank}"])
@@ -236,7 +241,8 @@ def main(args: Args) -> dict:
         if not is_main:
             return
         rng = {"cpu_0": torch.get_rng_state()}
-        extra = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "data"},
+        extra = {"schedule_steps": schedule,
+                 "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "data"},
                  "data": [str(p) for p in args.data], "world_size": world, "loss": float(ema or 0.0)}
         save_checkpoint(ckpt_path, model, step=step, data_summary=summary, gripper=gripper,
                         tcp_in_gripper=tcp_in_gripper, optimizer=opt, rng=rng, extra=extra)
@@ -257,7 +263,7 @@ def main(args: Args) -> dict:
             if step >= args.steps:
                 break
             t0 = time.perf_counter()
-            lr = lr_at(cfg, step, args.steps, cfg.lr)
+            lr = lr_at(cfg, step, schedule, cfg.lr)
             for group in opt.param_groups:
                 group["lr"] = lr
             loss = train_model(batch["pa"].to(device), batch["pb"].to(device), batch["target"].to(device), batch["text"],
