@@ -314,6 +314,10 @@ def main(args: Args) -> int:
                         ("--candidates", args.candidates), ("--camera-size", args.camera_size),
                         ("--video-size", args.video_size), ("--video-every", args.video_every)):
         at_least(flag, value, 1)
+    for flag, given, policy in (("--data", args.data is not None, "match"), ("--checkpoint", args.checkpoint is not None,
+                                "imagine"), ("--refine", args.refine != "none", "imagine")):
+        if given and args.policy != policy:
+            raise UsageError(f"{flag} is for --policy {policy}; this is --policy {args.policy}")
     env_ids = resolve_env_ids(args.env_id)
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:

@@ -52,6 +52,11 @@ def test_eval_refuses_counts_below_one(flag, value):
     assert_usage_error(out, ">= 1")
 
 
+def test_eval_flags_of_another_policy_are_refused():
+    assert_usage_error(run("eval", "--policy", "expert", "--data", "x.h5"), "--data", "--policy match")
+    assert_usage_error(run("eval", "--policy", "match", "--checkpoint", "ck"), "--checkpoint", "--policy imagine")
+
+
 def test_unknown_env_id_names_the_choices():
     assert_usage_error(run("eval", "-e", "Nope-v1", "--policy", "expert"), "-e", "PhoneOnBase-v1", "rlbench")
     assert_usage_error(run("demos", "generate", "-e", "Nope-v1"), "-e", "Nope-v1")
