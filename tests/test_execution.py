@@ -47,12 +47,12 @@ def _eval(env_id: str, seed: int, tmp_path) -> dict:
 
 @pytest.mark.parametrize("env_id", ALL_TASKS)
 def test_eval_expert_and_demo_expert_agree(env_id, tmp_path):
-    """Seed 0 (and seed 1 where the expert fails seed 0: it fails a few percent of seeds, BENCHMARKS.md): the same
+    """Seed 1 (and seed 0 where the expert fails seed 1: it fails up to 2% of seeds, BENCHMARKS.md): the same
     outcome, the same key-frame steps and the same number of env steps from both commands; one of the two seeds is
-    solved."""
+    solved. (Seed 1 first: every task solves it, and the charger's seed 0 plans for a minute.)"""
     from ms_imagine.eval.run import SETTLE_STEPS
 
-    for seed in (0, 1):
+    for seed in (1, 0):
         demo, ev = _demo(env_id, seed, tmp_path), _eval(env_id, seed, tmp_path)
         assert ev["success_at_end"] == (demo is not None), (seed, ev)
         if demo is not None:
@@ -61,7 +61,7 @@ def test_eval_expert_and_demo_expert_agree(env_id, tmp_path):
             assert ev["keyframe_steps"] == recorded
             assert ev["episode_len"] == demo["elapsed_steps"] + SETTLE_STEPS
             return
-    pytest.fail(f"{env_id}: the expert solved neither seed 0 nor seed 1 ({ev['failed_stage']})")
+    pytest.fail(f"{env_id}: the expert solved neither seed 1 nor seed 0 ({ev['failed_stage']})")
 
 
 def test_policy_and_dataset_import_no_simulator():
