@@ -15,6 +15,12 @@ import pytest
 CLI = str(Path(sys.executable).parent / "ms-imagine")
 
 
+def _default_sigint():
+    """pytest-xdist workers ignore SIGINT, and an ignored signal stays ignored in their children: give the command
+    under test the terminal's default, as a user's shell does."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def run(*args, timeout=300):
     return subprocess.run([CLI, *map(str, args)], capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, "CI": "true"})
@@ -115,7 +121,7 @@ def test_pick_and_place_checkpoints_swapped(tmp_path):
 def _sigint_after_first_demo(cmd: list, partial_glob: str, root: Path, timeout: float = 240):
     """Start ``cmd``, wait until a demo is finished (its json record written), then Ctrl-C it."""
     proc = subprocess.Popen([CLI, *map(str, cmd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "CI": "true"})
+                            env={**os.environ, "CI": "true"}, preexec_fn=_default_sigint)
     t0 = time.time()
     while time.time() - t0 < timeout and proc.poll() is None:
         parts = list(root.rglob(partial_glob))
@@ -162,7 +168,8 @@ def test_generate_keeps_the_demos_finished_before_ctrl_c_and_never_overwrites_si
 def test_interrupted_eval_keeps_its_episodes_and_exits_130(tmp_path):
     js = tmp_path / "r.json"
     proc = subprocess.Popen([CLI, "eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "-n", "20", "--quiet",
-                             "--json", str(js)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--json", str(js)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
     time.sleep(15)  # start-up and an episode or two
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -228,7 +235,7 @@ def test_interrupted_training_saves_the_steps_done_and_exits_130(phone_training_
     out = tmp_path / "ck"
     proc = subprocess.Popen([CLI, "train", "--data", str(phone_training_set), "--steps", "100000", "--batch-size", "2",
                              "--num-points", "64", "--out", str(out), "--quiet"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     t0 = time.time()
     while time.time() - t0 < 120 and not ((out / "metrics.jsonl").is_file() and (out / "metrics.jsonl").read_text()):
         time.sleep(0.5)
