@@ -21,6 +21,17 @@ def _default_sigint():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+def _stop(proc) -> tuple[str, str]:
+    """Ctrl-C ``proc`` and collect its output; kill it if it does not end (so a failed test leaks no process)."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
 def run(*args, timeout=300):
     return subprocess.run([CLI, *map(str, args)], capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, "CI": "true"})
@@ -128,8 +139,7 @@ def _sigint_after_first_demo(cmd: list, partial_glob: str, root: Path, timeout: 
         if parts and json.loads(parts[0].read_text() or "{}").get("episodes"):
             break
         time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=120)
+    out, err = _stop(proc)
     return proc.returncode, out, err
 
 
@@ -171,8 +181,7 @@ def test_interrupted_eval_keeps_its_episodes_and_exits_130(tmp_path):
                              "--json", str(js)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_default_sigint)
     time.sleep(15)  # start-up and an episode or two
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    _, err = _stop(proc)
     assert proc.returncode == 130, err
     data = json.loads(js.read_text())
     assert data["interrupted"] and len(data["episodes"]) < 20
@@ -239,8 +248,7 @@ def test_interrupted_training_saves_the_steps_done_and_exits_130(phone_training_
     t0 = time.time()
     while time.time() - t0 < 120 and not ((out / "metrics.jsonl").is_file() and (out / "metrics.jsonl").read_text()):
         time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    _, err = _stop(proc)
     assert proc.returncode == 130, err
     assert "continue with --resume" in err
     from ms_imagine.policy.checkpoint import load_checkpoint
