@@ -101,8 +101,8 @@ def rigid_error(X_pred, X_true, symmetric: bool = False) -> tuple[float, float]:
 
     Xp = torch.as_tensor(np.asarray(X_pred), dtype=torch.float64)
     best = None
-    for S in ([torch.eye(4, dtype=torch.float64), torch.diag(torch.tensor(_TWIN_DIAG, dtype=torch.float64))] if symmetric else [torch.eye(4, dtype=torch.float64)]):
-        Xt = S @ torch.as_tensor(np.asarray(X_true), dtype=torch.float64)
+    for S in ([np.eye(4), np.diag(_TWIN_DIAG)] if symmetric else [np.eye(4)]):
+        Xt = torch.as_tensor(S @ np.asarray(X_true, dtype=np.float64))
         rot = float(rotation_angle_deg(Xp[:3, :3] @ Xt[:3, :3].T))
         trans = float(torch.linalg.norm(Xp[:3, 3] - Xt[:3, 3]))
         if best is None or rot < best[0]:

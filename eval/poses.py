@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from typing import Literal, Optional
 
 import numpy as np
-import tyro  # noqa: F401 - Args is parsed by tyro (ms_imagine.usage.run)
 
 from ms_imagine.usage import UsageError, at_least, input_file, output_file, run
 

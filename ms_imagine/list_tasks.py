@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import sys
-
 from dataclasses import dataclass
 from typing import Optional
-
-import tyro  # noqa: F401 - Args is parsed by tyro (ms_imagine.usage.run)
 
 from ms_imagine.usage import UsageError, run
 

@@ -37,13 +37,9 @@ class Choices:
     def __init__(self, poses: list):
         if not poses:
             raise ValueError("Choices needs at least one pose")
-        self._poses = list(poses)
+        self.poses = list(poses)
         self.index = 0
         self.executed = None
-
-    @property
-    def poses(self) -> list:
-        return self._poses
 
     def __call__(self):
         return self.poses[self.index]
