@@ -28,7 +28,7 @@ import numpy as np
 
 from ms_imagine.usage import UsageError, at_least, input_file, output_file, run
 
-__all__ = ["Args", "main", "pose_errors"]
+__all__ = ["Args", "main", "pose_errors", "selection_criteria"]
 
 
 @dataclass
@@ -94,6 +94,20 @@ def _summary(rows: list[dict]) -> dict:
     return out
 
 
+def selection_criteria(rows: list[dict]) -> dict:
+    """The model-selection criteria of docs/model_selection.md, per model kind ("pick"; "place" = place + preplace):
+    the mean over tasks of each task's median chamfer (mm), and of its mean rotation error (deg)."""
+    out = {}
+    for group, kinds in (("pick", ("pick",)), ("place", ("preplace", "place"))):
+        tasks = sorted({r["env_id"] for r in rows if r["kind"] in kinds})
+        if not tasks:
+            continue
+        per = [[r for r in rows if r["env_id"] == t and r["kind"] in kinds] for t in tasks]
+        out[group] = dict(tasks=len(tasks), chamfer_mm=float(np.mean([np.median([r["chamfer_mm"] for r in p]) for p in per])),
+                          rot_deg=float(np.mean([np.mean([r["rot_deg"] for r in p]) for p in per])))
+    return out
+
+
 def main(args: Args) -> int:
     from ms_imagine.dataset import TrainingSetError, read_training_set
     from ms_imagine.geometry import invert_transform
@@ -124,16 +138,20 @@ def main(args: Args) -> int:
         rows.append(dict(env_id=s.env_id, kind=s.kind, source=s.source, seconds=im.seconds,
                          **pose_errors(np.asarray(pred, dtype=np.float64), true, pb)))
     summary = _summary(rows)
+    criteria = selection_criteria(rows)
     print(f"{'task / key-frame':<44} {'n':>3} {'rot deg':>14} {'trans cm':>14} {'chamfer mm':>14}   (mean / median)")
     for key, v in summary.items():
         print(f"{key:<44} {v['n']:>3} " + " ".join(f"{v[m]['mean']:>6.2f} / {v[m]['median']:<5.2f}"
                                               for m in ("rot_deg", "trans_cm", "chamfer_mm")))
+    for group, v in criteria.items():
+        print(f"{group}: mean over {v['tasks']} tasks of the median chamfer {v['chamfer_mm']:.2f} mm, "
+              f"of the mean rotation {v['rot_deg']:.1f} deg")
     print(f"{len(rows)} key-frames in {time.time() - t0:.0f} s ({np.mean([r['seconds'] for r in rows]):.2f} s each)")
     if args.json is not None:
         from ms_imagine.eval.run import write_json
 
         write_json(args.json, dict(policy=args.policy, data=args.data, checkpoint=args.checkpoint, demos=args.demos,
-                                   summary=summary, samples=rows))
+                                   summary=summary, criteria=criteria, samples=rows))
         print(f"wrote {args.json}")
     return 0
 

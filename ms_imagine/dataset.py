@@ -259,11 +259,17 @@ class ImagineDataset(Dataset):
 
     def __init__(self, paths: str | os.PathLike | Sequence[str | os.PathLike], kind: str, num_points: int,
                  voxel_size: float = 0.004, augment: bool = True, center_place_target: bool = True,
-                 sample_kinds: Sequence[str] | None = None, rotate_a: bool = True, keep_min: float = 1.0) -> None:
+                 sample_kinds: Sequence[str] | None = None, rotate_a: bool = True, keep_min: float = 1.0,
+                 place_frame: str = "world", frame_flips: bool = False) -> None:
         """sample_kinds: the sample kinds to use (default KIND_GROUPS[kind]); e.g. kind "place" with ("pick",) is a
         pair-generation model of the pick samples (the pick-part ablation's "place" row).  keep_min < 1 (with
         augment): each draw keeps a uniform fraction in [keep_min, 1] of the voxelised points (random downsampling;
-        the frame is that of the kept points)."""
+        the frame is that of the kept points).  place_frame "placement" (kind "place"): the target is P_ab in the
+        drawn P_a's canonical frame (`dense_frame`), so its P_a rows are the drawn P_a's canonical coordinates
+        (ImagineConfig.place_frame); center_place_target is then moot.  frame_flips (with augment): each draw's
+        frames get a random proper sign flip (ImagineConfig.frame_flips)."""
+        if place_frame not in ("world", "placement"):
+            raise ValueError(f"place_frame={place_frame!r}: must be 'world' or 'placement'")
         if not 0.0 < keep_min <= 1.0:
             raise ValueError(f"keep_min={keep_min}: must be in (0, 1]")
         if kind not in KIND_GROUPS:
@@ -284,6 +290,8 @@ class ImagineDataset(Dataset):
         self.center_place_target = center_place_target
         self.rotate_a = rotate_a
         self.keep_min = keep_min
+        self.place_frame = place_frame if kind == "place" else "world"
+        self.frame_flips = frame_flips
         self.samples: list[Sample] = []
         self.file_attrs: dict[str, dict] = {}
         for p in self.paths:
@@ -325,7 +333,12 @@ class ImagineDataset(Dataset):
         n = s.pa.shape[0]
         pab = torch.from_numpy(s.pab).double()
         target = torch.cat([pab[:n][ia], pab[n:][ib]], dim=0)
-        if self.kind == "place" and self.center_place_target:
+        if self.place_frame == "placement":
+            # world -> the sample's P_a coordinates (T_a^-1) -> the drawn P_a's centred, rotated, canonical coordinates
+            Ta = torch.from_numpy(s.Ta).double()
+            original = (target - Ta[:3, 3]) @ Ta[:3, :3]
+            target = (original - torch.from_numpy(s.pa[:, :3]).double().mean(0)) @ ra.T @ frame_a.double()
+        elif self.kind == "place" and self.center_place_target:
             target = target - pab.mean(0)
         return {"pa": pa, "pb": pb, "target": target.float(), "text": conditioning_text(s.kind, s.instruction),
                 "kind": s.kind, "index": i, "rot_a": ra.float(), "rot_b": rb.float(), "frame_a": frame_a,
@@ -345,6 +358,10 @@ class ImagineDataset(Dataset):
         p = cloud[rows]
         xyz = (p[:, :3] - c) @ rotation.T
         frame = dense_frame((cloud[voxel_rows, :3] - c) @ rotation.T)
+        if self.augment and self.frame_flips:
+            from ms_imagine.policy.frames import flipped  # lazy: the policy package imports this module
+
+            frame = flipped(frame, int(torch.randint(4, ())))
         return torch.cat([xyz, p[:, 3:]], 1).float(), rows, frame
 
     def gripper(self) -> tuple[np.ndarray, np.ndarray] | None:

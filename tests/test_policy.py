@@ -118,7 +118,7 @@ def test_voxelize_average_and_trilinear_devoxelize():
 
 @pytest.mark.parametrize("preset,frame", [("paper", "none"), ("paper", "pca"), ("cpu", "pca"), ("cpu", "none")])
 def test_encoder_shapes_permutation_and_invariance(preset, frame):
-    cfg = tiny(preset, encoder_frame=frame)
+    cfg = tiny(preset, encoder_frame=frame, **({"place_frame": "world"} if frame == "none" else {}))
     torch.manual_seed(0)
     enc = PointEncoder(cfg).eval()
     x = make_toy_cloud(2, 64)
@@ -277,26 +277,26 @@ def test_sampler_one_and_n_steps_and_features_once(preset):
         hold = torch.randn(B, n, 3) * 0.05
         texts = ["pick: a", "pick: b"]
         x0 = torch.randn(B, 2 * n, 3) * cfg.noise_std
-        out1 = model.sample(pa, pb, texts, steps=1, x0=x0, a_hold=hold if kind == "pick" else None)
+        out1 = model.sample(pa, pb, texts, steps=1, x0=x0, a_hold=hold if model.holds_a else None)
         start = x0.clone()
-        if kind == "pick":
+        if model.holds_a:
             start[:, :n] = hold
         ctx = model.condition(pa, pb, texts)
         v = model.velocity(start, torch.zeros(B), ctx)
         expect = start + v
-        if kind == "pick":
+        if model.holds_a:
             expect[:, :n] = hold
         assert torch.allclose(out1, expect, atol=1e-5)
         calls = {"a": 0, "b": 0}
         ha = model.phi_a.register_forward_hook(lambda *_: calls.__setitem__("a", calls["a"] + 1))
         hb = model.phi_b.register_forward_hook(lambda *_: calls.__setitem__("b", calls["b"] + 1))
-        outN, traj = model.sample(pa, pb, texts, steps=7, x0=x0, a_hold=hold if kind == "pick" else None,
+        outN, traj = model.sample(pa, pb, texts, steps=7, x0=x0, a_hold=hold if model.holds_a else None,
                                   return_trajectory=True)
         ha.remove(), hb.remove()
         assert calls == {"a": 1, "b": 1}  # encoders once per generation, not per step
         assert outN.shape == (B, 2 * n, 3) and len(traj) == 8 and torch.isfinite(outN).all()
-        if kind == "pick":
-            assert torch.equal(outN[:, :n], hold)  # the gripper is held at its canonical positions
+        if model.holds_a:
+            assert torch.equal(outN[:, :n], hold)  # the gripper / placement is held at its given positions
         loss = model(pa, pb, torch.randn(B, 2 * n, 3) * 0.05, texts)
         assert loss.ndim == 0 and torch.isfinite(loss)
 
@@ -428,6 +428,52 @@ def test_dataset_roundtrip_augmentation_and_kinds(toy_pick, toy_place, tmp_path)
         assert set(it.kind for it in ds.samples) <= ({"pick"} if kind == "pick" else {"preplace", "place"})
     with pytest.raises(TrainingSetError, match="no preplace/place samples"):
         ImagineDataset(toy_pick, "place", 64)
+
+
+def test_place_target_in_the_placement_frame(toy_place):
+    """place_frame "placement": the target's P_a rows are the drawn P_a's canonical coordinates (what the model
+    holds), and the action fitted from the target is the same relative motion as from the world-frame target."""
+    from ms_imagine.geometry import place_action
+
+    world = ImagineDataset(toy_place, "place", 128)
+    placement = ImagineDataset(toy_place, "place", 128, place_frame="placement")
+    for i in range(len(world)):
+        torch.manual_seed(i)
+        w = world[i]
+        torch.manual_seed(i)
+        p = placement[i]
+        assert torch.equal(w["pa"], p["pa"]) and torch.equal(w["pb"], p["pb"])  # the same draws
+        held = p["pa"][:, :3].double() @ p["frame_a"].double()
+        assert (held - p["target"][:128].double()).abs().max() < 1e-5
+        motions = [place_action(*fit_parts(it["pa"], it["pb"], it["target"])) for it in (w, p)]
+        r, t = pose_err(*motions)
+        assert r < 1e-3 and t < 1e-6
+    with pytest.raises(ValueError, match="place_frame"):
+        get_config("cpu", place_frame="placement", dense_frames=False)
+    model = ImaginationModel(tiny(place_frame="placement"), "place")
+    assert model.holds_a and not ImaginationModel(tiny(place_frame="world"), "place").holds_a
+
+
+def test_frame_flips_draw_proper_flipped_frames_and_targets_follow(toy_place):
+    """frame_flips: each draw's PCA frame is the unflipped one times one of the four proper sign flips, all four
+    occur, and the placement-frame target is expressed in the flipped frame."""
+    from ms_imagine.policy.frames import SIGN_FLIPS
+
+    plain = ImagineDataset(toy_place, "place", 64, place_frame="placement")
+    flips = ImagineDataset(toy_place, "place", 64, place_frame="placement", frame_flips=True)
+    seen = set()
+    for trial in range(24):
+        torch.manual_seed(trial)
+        a = plain[0]
+        torch.manual_seed(trial)
+        b = flips[0]
+        signs = (a["frame_a"].double().T @ b["frame_a"].double()).diagonal()
+        assert torch.allclose((a["frame_a"] * signs.float()), b["frame_a"], atol=1e-6)
+        assert torch.linalg.det(b["frame_a"].double()) > 0.999
+        seen.add(tuple(signs.round().int().tolist()))
+        held = b["pa"][:, :3].double() @ b["frame_a"].double()
+        assert (held - b["target"][:64].double()).abs().max() < 1e-5
+    assert seen == {tuple(int(v) for v in row) for row in SIGN_FLIPS.tolist()}
 
 
 def test_dataset_random_downsampling_keeps_a_fraction_of_the_points(toy_pick):

@@ -78,7 +78,8 @@ def step_time(config: str, kind: str, data: Path, steps: int = 20, warmup: int =
     """Mean wall time of one optimisation step (data loading excluded and measured separately)."""
     cfg = get_config(config, **({"batch_size": batch_size} if batch_size else {}))
     ds = ImagineDataset(data, kind, cfg.num_points, cfg.voxel_size,
-                        rotate_a=not (kind == "pick" and cfg.pick_gripper_canonical))
+                        rotate_a=not (kind == "pick" and cfg.pick_gripper_canonical), place_frame=cfg.place_frame,
+                                 frame_flips=cfg.frame_flips)
     model = ImaginationModel(cfg, kind).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
     t_step, t_data = [], []

@@ -17,6 +17,7 @@ _GENERATORS = ("pvcnn", "pointnet")
 _FRAMES = ("none", "pca")
 _LANGUAGES = ("hashed", "clip")
 _SCHEDULES = ("cosine", "exponential", "constant")
+_PLACE_FRAMES = ("world", "placement")
 
 
 class ConfigMismatchError(ValueError):
@@ -38,6 +39,13 @@ class ImagineConfig:
     center_place_target: bool = True
     """Place mode: shift each target P_ab to its centroid (a_place = T_a^-1 T_b is unchanged by a common shift)."""
 
+    place_frame: str = "world"
+    """Frame of the place target P_ab: "world" (the demo's world axes, centred: the paper) or "placement" (the
+    placement P_a's own canonical PCA frame, needs encoder_frame "pca" and dense_frames). The encoders' features are
+    rotation invariant, so in the world frame the placement's world orientation, which varies between demos, cannot
+    be inferred and the target is a blur over it; in the placement's frame the P_a part of P_ab is the input itself,
+    held fixed like the pick model's gripper, and only the object's points are generated."""
+
     # --- encoders phi_a, phi_b -------------------------------------------------------------------------------
     encoder: str = "pvcnn"
     """Point encoder backbone: "pvcnn" (point-voxel CNN, pure PyTorch) or "pointnet" (ablation)."""
@@ -49,6 +57,11 @@ class ImagineConfig:
     """With encoder_frame "pca": compute each cloud's frame from the whole voxelised cloud (preprocessing passes it
     to the model) instead of from the num_points the encoder sees, whose random draws flip a near-symmetric cloud's
     frame often (measured on the StackWine / PhoneOnBase demos: 13-79% of draws)."""
+    frame_flips: bool = False
+    """With encoder_frame "pca": stochastic frame averaging over the frame's sign ambiguity (Puny et al. 2022).
+    Training draws one of the four proper sign flips of each input's PCA frame at random (targets expressed in a
+    flipped frame follow it), so the model never relies on third-moment signs, which flip on near-symmetric and
+    partial clouds; at inference, candidate k uses flip k mod 4 and the consensus of the candidates is taken."""
     encoder_align: bool = False
     """With encoder_frame "pca": a learned input alignment (PointNet's T-Net, constrained to a rotation) turns the
     canonical coordinates before the backbone. A PCA frame of a partial cloud jitters between views (measured on the
@@ -152,6 +165,12 @@ class ImagineConfig:
             bad("encoder_frame", self.encoder_frame, f"must be one of {_FRAMES}")
         if self.encoder_align and self.encoder_frame != "pca":
             bad("encoder_align", self.encoder_align, 'aligns the PCA frame: needs encoder_frame="pca"')
+        if self.frame_flips and not (self.encoder_frame == "pca" and self.dense_frames):
+            bad("frame_flips", self.frame_flips, 'flips the PCA frames: needs encoder_frame="pca" and dense_frames')
+        if self.place_frame not in _PLACE_FRAMES:
+            bad("place_frame", self.place_frame, f"must be one of {_PLACE_FRAMES}")
+        if self.place_frame == "placement" and not (self.encoder_frame == "pca" and self.dense_frames):
+            bad("place_frame", self.place_frame, 'the placement\'s frame needs encoder_frame="pca" and dense_frames')
         if self.language not in _LANGUAGES:
             bad("language", self.language, f"must be one of {_LANGUAGES}")
         if self.lr_schedule not in _SCHEDULES:
@@ -229,13 +248,15 @@ PAPER = ImagineConfig(
     warmup_steps=500,
 )
 
-# This 2-core CPU: rotation invariance by construction (PCA frame), small PointNet encoders and an MLP-with-global-
+# This 2-core CPU: rotation invariance by construction (PCA frame), the place target in the placement's frame (chosen
+# on the validation proxy, docs/model_selection.md), small PointNet encoders and an MLP-with-global-
 # context generator, 512 points per cloud, few Euler steps (rectified flow: 20 are as good as 1000 here; see the
 # benchmark in ms_imagine.policy.bench).
 CPU = ImagineConfig(
     name="cpu",
     num_points=256,
     dense_frames=True,
+    place_frame="placement",
     encoder="pointnet",
     encoder_frame="pca",
     encoder_channels=(64, 128),

@@ -13,7 +13,17 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["pca_frame", "to_canonical"]
+__all__ = ["pca_frame", "to_canonical", "SIGN_FLIPS", "flipped"]
+
+# The proper sign changes of a PCA frame's axes: the frame set that frame averaging (Puny et al. 2022) runs over when
+# the third-moment signs are unreliable.  Index 0 is the identity.
+SIGN_FLIPS = torch.tensor([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+
+
+def flipped(frame: torch.Tensor, index: torch.Tensor | int) -> torch.Tensor:
+    """(..., 3, 3) frames with their columns' signs changed by SIGN_FLIPS[index] (still proper rotations)."""
+    signs = SIGN_FLIPS.to(frame)[index]
+    return frame * signs.unsqueeze(-2)
 
 
 def pca_frame(xyz: torch.Tensor, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

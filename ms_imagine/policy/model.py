@@ -5,10 +5,11 @@ Layout of every joint cloud: [P_a points (n_a) | P_b points (n_b)].
 - Training (`forward` returns the loss): X_0 ~ N(0, noise_std^2), t ~ U(0, 1) (stratified over the batch),
   X_t = t P_ab + (1 - t) X_0, target velocity P_ab - X_0; the squared error is summed over points and xyz and
   averaged over the batch.
-  Pick mode: the gripper part of X_t is held at its canonical position P_ab[:n_a] for every t and only P_b's points
-  are in the loss.  Place mode: every point is generated and in the loss.
+  Pick mode (and place mode with the config's place_frame "placement"): the P_a part of X_t is held at its target
+  position P_ab[:n_a] (the canonical gripper; the placement in its own frame) for every t and only P_b's points are
+  in the loss.  Place mode in the world frame: every point is generated and in the loss.
 - Sampling (`sample`): the encoders and the language run once; then N Euler steps
-  X_{t + 1/N} = X_t + v(X_t, t) / N from X_0 (pick: the gripper part stays at `a_hold`).
+  X_{t + 1/N} = X_t + v(X_t, t) / N from X_0 (where P_a is held: it stays at `a_hold`).
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ class ImaginationModel(nn.Module):
         self.phi_b = PointEncoder(cfg)
         self.language = LanguageEncoder(cfg)
         self.generator = make_generator(cfg)
+        self.holds_a = kind == "pick" or cfg.place_frame == "placement"
+        """P_a's part of the imagined cloud is given (a_hold), not generated."""
 
     # --- conditioning (once per generation) ------------------------------------------------------------------
     def condition(self, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str], frames=None) -> dict:
@@ -73,14 +76,14 @@ class ImaginationModel(nn.Module):
         ctx = self.condition(pa, pb, texts, frames)
         if x0 is None:
             x0 = torch.randn_like(target) * self.cfg.noise_std
-        if self.kind == "pick":
+        if self.holds_a:
             x0 = torch.cat([target[:, :n_a], x0[:, n_a:]], dim=1)
         if t is None:  # t ~ U(0, 1), stratified over the batch (same marginal, lower-variance gradient)
             u = (torch.arange(B, device=target.device) + torch.rand(B, device=target.device)) / B
             t = u[torch.randperm(B, device=target.device)].to(target.dtype)
         x_t = t[:, None, None] * target + (1 - t[:, None, None]) * x0
         err = (self.velocity(x_t, t, ctx) - (target - x0)) ** 2
-        if self.kind == "pick":
+        if self.holds_a:
             err = err[:, n_a:]
         return err.sum(dim=(1, 2)).mean()
 
@@ -91,9 +94,11 @@ class ImaginationModel(nn.Module):
                x0: torch.Tensor | None = None, return_trajectory: bool = False, frames=None):
         """Generate P_ab_hat (B, n_a + n_b, 3) with `steps` Euler steps (default cfg.sample_steps).
 
-        Pick mode needs a_hold (B, n_a, 3): the gripper's canonical positions, held fixed.  With return_trajectory
-        the states X_0 .. X_1 come back too, as a list of (B, n_a + n_b, 3).  frames: as in `condition`.  x0 (B, n_a + n_b, 3) replaces the
-        random start N(0, noise_std^2) (drawn on the CPU from `generator`, so it is reproducible on any device).
+        A model that holds P_a (`holds_a`) keeps P_a's part at a_hold (B, n_a, 3): the canonical gripper, which a
+        pick model needs to be given; a place model defaults to P_a's own canonical coordinates.  With
+        return_trajectory the states X_0 .. X_1 come back too, as a list of (B, n_a + n_b, 3).  frames: as in
+        `condition`.  x0 (B, n_a + n_b, 3) replaces the random start N(0, noise_std^2) (drawn on the CPU from
+        `generator`, so it is reproducible on any device).
         """
         steps = self.cfg.sample_steps if steps is None else int(steps)
         if steps < 1:
@@ -103,16 +108,18 @@ class ImaginationModel(nn.Module):
         if x0 is None:
             x0 = torch.randn(B, n_a + n_b, 3, generator=generator, device="cpu") * self.cfg.noise_std
         x = x0.to(pa.device, pa.dtype)
-        if self.kind == "pick":
+        if self.holds_a and self.kind == "place" and a_hold is None:  # the placement in its own canonical frame
+            a_hold = self.phi_a.canonical_xyz(pa[..., :3], frames[0] if frames is not None else None)
+        if self.holds_a:
             if a_hold is None or a_hold.shape != (B, n_a, 3):
-                raise ValueError(f"pick sampling needs a_hold of shape {(B, n_a, 3)} (the canonical gripper points)")
+                raise ValueError(f"{self.kind} sampling needs a_hold of shape {(B, n_a, 3)} (P_a's held points)")
             x = torch.cat([a_hold.to(x), x[:, n_a:]], dim=1)
         traj = [x.clone()] if return_trajectory else None
         dt = 1.0 / steps
         for i in range(steps):
             t = torch.full((B,), i * dt, device=x.device, dtype=x.dtype)
             v = self.velocity(x, t, ctx)
-            if self.kind == "pick":
+            if self.holds_a:
                 v[:, :n_a] = 0
             x = x + v * dt
             if traj is not None:

@@ -25,6 +25,7 @@ from ms_imagine.geometry import invert_transform, rigid_fit, transform_points
 
 from .actions import pick_pose_world, place_motion_world, place_tcp_world, translation
 from .checkpoint import load_checkpoint, model_from_checkpoint
+from .frames import SIGN_FLIPS, flipped
 from .model import ImaginationModel
 
 __all__ = ["Imagination", "Policy", "auto_device"]
@@ -149,8 +150,10 @@ class Policy:
         """k independent preprocessings (resampling draws) of one cloud: (K, N, C), (K, N) rows, centroid,
         (K, 3, 3) frames."""
         drawn = [self._prep(model, cloud) for _ in range(k)]
-        return (torch.stack([d[0] for d in drawn]), torch.stack([d[1] for d in drawn]), drawn[0][2],
-                torch.stack([d[3] for d in drawn]))
+        frames = torch.stack([d[3] for d in drawn])
+        if model.cfg.frame_flips:  # frame averaging: the candidates run in the frame set's members in turn
+            frames = flipped(frames, torch.arange(k) % SIGN_FLIPS.shape[0])
+        return torch.stack([d[0] for d in drawn]), torch.stack([d[1] for d in drawn]), drawn[0][2], frames
 
     def _refined(self, observed: torch.Tensor, imagined: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
         """(K, n, 3) observed (centred) and imagined points, (K, 4, 4) Kabsch fits -> the fits, ICP-refined where

@@ -68,7 +68,8 @@ class Args:
     clip_path: str | None = None
     """Use the CLIP ViT-B/32 text encoder from this local path instead of the built-in hashed one."""
     encoder_frame: Literal["none", "pca"] | None = None
-    """Override the config's encoder input frame (ablation: "none" = raw xyz + SO(3) augmentation only)."""
+    """Override the config's encoder input frame (ablation: "none" = raw xyz + SO(3) augmentation only, the place
+    target in the world frame: the paper's recipe)."""
     set: tuple[str, ...] = ()
     """Other config fields as KEY=VALUE (VALUE in JSON), e.g. --set gen_channels=[256,256,256] dropout=0.1."""
     quiet: bool = False
@@ -160,6 +161,8 @@ def main(args: Args) -> dict:
         overrides.update(language="clip", clip_path=args.clip_path)
     if args.encoder_frame is not None:
         overrides["encoder_frame"] = args.encoder_frame
+        if args.encoder_frame == "none":  # raw xyz: no PCA frames to compute or to express the place target in
+            overrides.update(dense_frames=False, place_frame="world")
     for item in args.set:
         key, sep, value = item.partition("=")
         if not sep:
@@ -199,7 +202,8 @@ def main(args: Args) -> dict:
         dataset = ImagineDataset(args.data, args.kind, cfg.num_points, cfg.voxel_size, augment=True,
                                  center_place_target=cfg.center_place_target, sample_kinds=args.samples,
                                  rotate_a=not (args.kind == "pick" and cfg.pick_gripper_canonical),
-                                 keep_min=cfg.augment_keep_min)
+                                 keep_min=cfg.augment_keep_min, place_frame=cfg.place_frame,
+                                 frame_flips=cfg.frame_flips)
     except (TrainingSetError, FileNotFoundError) as e:  # not a training set, or no samples of this --kind
         raise UsageError(f"--data: {e}") from None
     summary = dataset.summary()
