@@ -23,8 +23,8 @@ def short_name(env_id: str) -> str:
 
 
 def paper_success(env_id: str, policy: str, demos: int | None = 10) -> float | None:
-    """The paper's success (%) for env_id with ``policy`` ("imagine" with ``demos`` demos, or "expert"); None where
-    it reports none."""
+    """The paper's success (%) for env_id with ``policy`` ("imagine" or "rpdiff" with ``demos`` demos, or
+    "expert"); None where it reports none."""
     try:
         paper = _cls(env_id).PAPER
     except KeyError:

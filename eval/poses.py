@@ -35,10 +35,11 @@ __all__ = ["Args", "main", "pose_errors", "selection_criteria"]
 class Args:
     data: str
     """held-out training-set file: the key-frames to predict"""
-    policy: Literal["imagine", "match"] = "imagine"
-    """imagine: the Imagination Policy of --checkpoint; match: registration to the demos of --demos"""
+    policy: Literal["imagine", "match", "pose"] = "imagine"
+    """imagine: the Imagination Policy of --checkpoint; match: registration to the demos of --demos; pose: the direct
+    relative-pose baseline of --checkpoint"""
     checkpoint: Optional[str] = None
-    """--policy imagine: folder with pick.pt / place.pt (default: the shipped checkpoints)"""
+    """--policy imagine / pose: folder with pick.pt / place.pt (imagine's default: the shipped checkpoints)"""
     demos: Optional[str] = None
     """--policy match: the training set whose demos it registers to"""
     flow_steps: Optional[int] = None
@@ -82,7 +83,9 @@ def _policy(args: Args):
         return MatchPolicy.from_training_set(input_file("--demos", args.demos))
     from ms_imagine.eval.run import load_policy
 
-    return load_policy(args.checkpoint, args.seed, args.flow_steps, args.refine)
+    if args.policy == "pose" and args.checkpoint is None:
+        raise UsageError("--policy pose needs --checkpoint (the models of `ms-imagine train --output pose`)")
+    return load_policy(args.checkpoint, args.seed, args.flow_steps, args.refine, args.policy)
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -103,7 +106,8 @@ def selection_criteria(rows: list[dict]) -> dict:
         if not tasks:
             continue
         per = [[r for r in rows if r["env_id"] == t and r["kind"] in kinds] for t in tasks]
-        out[group] = dict(tasks=len(tasks), chamfer_mm=float(np.mean([np.median([r["chamfer_mm"] for r in p]) for p in per])),
+        out[group] = dict(tasks=len(tasks),
+                          chamfer_mm=float(np.mean([np.median([r["chamfer_mm"] for r in p]) for p in per])),
                           rot_deg=float(np.mean([np.mean([r["rot_deg"] for r in p]) for p in per])))
     return out
 

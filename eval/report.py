@@ -5,8 +5,8 @@
 One table per file: each task's successes out of its episodes, success_once with its standard error, success_at_end,
 the mean episode length and wall time, how the failures ended (the stage that could not be planned, or "executed"
 for an episode that ran to the end and missed), and the paper's figure for the same policy (the expert row for
-`--policy expert`; the Imagination Policy with ``--demos`` demos otherwise). BENCHMARKS.md's evaluation tables are
-this command's output.
+`--policy expert`, RPDiff's for `--policy pose`, the Imagination Policy's with ``--demos`` demos otherwise).
+BENCHMARKS.md's evaluation tables are this command's output.
 """
 
 from __future__ import annotations
@@ -39,12 +39,16 @@ def _failures(episodes: list[dict]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(ends.items())) or "-"
 
 
+PAPER_ROWS = {"expert": "expert", "pose": "rpdiff"}  # --policy -> the paper's row to compare with (else "imagine")
+
+
 def markdown_table(data: dict, demos: int = 10) -> str:
     from ms_imagine.eval.paper import paper_success, short_name
 
     tasks = data["tasks"] if "tasks" in data else [data]
     policy = data.get("policy") or tasks[0].get("policy")
-    paper_col = "paper, expert" if policy == "expert" else f"paper, imagine ({demos} demos)"
+    paper_row = PAPER_ROWS.get(policy, "imagine")
+    paper_col = "paper, expert" if paper_row == "expert" else f"paper, {paper_row} ({demos} demos)"
     lines = [f"| task | successes | success_once | success_at_end | episode_len | wall s / episode | failures | "
              f"{paper_col} |", "|---|---|---|---|---|---|---|---|"]
     means = []
@@ -52,7 +56,7 @@ def markdown_table(data: dict, demos: int = 10) -> str:
         eps = t["episodes"]
         k = sum(e["success_once"] for e in eps)
         wall = sum(e.get("wall_s", 0.0) for e in eps) / max(len(eps), 1)
-        paper = paper_success(t["env_id"], "expert" if policy == "expert" else "imagine", demos)
+        paper = paper_success(t["env_id"], paper_row, demos)
         means.append(t["success_once"])
         lines.append(f"| {short_name(t['env_id'])} | {k}/{len(eps)} | {100 * t['success_once']:.1f} +- "
                      f"{100 * t['std_err']:.1f} | {100 * t['success_at_end']:.1f} | {t['episode_len']:.0f} | "

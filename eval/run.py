@@ -41,14 +41,15 @@ class Args:
     env_id: Annotated[str, tyro.conf.arg(aliases=["-e"])] = "StackWine-v1"
     """env id (the "ms_imagine:" prefix is accepted), a task group (rlbench, real-robot, long-horizon, articulated,
     ablation), or "all" for every task"""
-    policy: Literal["imagine", "expert", "match"] = "imagine"
+    policy: Literal["imagine", "expert", "match", "pose"] = "imagine"
     """imagine: the Imagination Policy; expert: the ground-truth key-frame poses (the paper's upper bound); match: the
-    training-free baseline that registers the observed clouds to the demos of --data"""
+    training-free baseline that registers the observed clouds to the demos of --data; pose: the direct relative-pose
+    baseline of --checkpoint (`ms-imagine train --output pose`)"""
     data: Optional[str] = None
     """--policy match: the training set (`ms-imagine demos convert`) whose demos it registers to"""
     checkpoint: Optional[str] = None
     """folder holding the pick and place checkpoints (pick.pt / place.pt, or training folders pick/ and place/);
-    default: the shipped ms_imagine/checkpoints"""
+    --policy imagine's default: the shipped ms_imagine/checkpoints; --policy pose needs one"""
     num_episodes: Annotated[int, tyro.conf.arg(aliases=["-n"])] = 10
     """episodes per run"""
     seed: int = TEST_SEED
@@ -98,18 +99,31 @@ def checkpoint_paths(checkpoint: Optional[str]) -> tuple[Path, Path]:
     return found[0], found[1]
 
 
-def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int], refine: str = "none"):
-    """The pick + place Policy of a checkpoint folder; an unreadable or mismatched checkpoint is a UsageError."""
+POLICY_OUTPUTS = {"imagine": "points", "pose": "pose"}  # --policy -> the models' ImagineConfig.output
+
+
+def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int], refine: str = "none",
+                policy: str = "imagine"):
+    """The pick + place Policy of a checkpoint folder; an unreadable or mismatched checkpoint, or models of another
+    --policy, is a UsageError."""
     from ms_imagine.policy.checkpoint import CheckpointError
     from ms_imagine.policy.policy import Policy
 
     try:
         pick, place = checkpoint_paths(checkpoint)
-        return Policy.from_checkpoints(pick=pick, place=place, seed=seed, steps=steps, refine=refine)
+        loaded = Policy.from_checkpoints(pick=pick, place=place, seed=seed, steps=steps, refine=refine)
     except FileNotFoundError as e:
         raise UsageError(f"--checkpoint: {e}") from None
     except (CheckpointError, ValueError) as e:  # not a checkpoint, a pick model where the place one belongs, ...
         raise UsageError(f"--checkpoint: {e}") from None
+    want = POLICY_OUTPUTS[policy]
+    for kind, info in loaded.info.items():
+        output = info["config"].get("output", "points")
+        if output != want:
+            other = next(k for k, v in POLICY_OUTPUTS.items() if v == output)
+            raise UsageError(f"--checkpoint: {info['path']} is a {other!r} model (output {output!r}); "
+                             f"--policy {policy} needs {want!r} models")
+    return loaded
 
 
 def check_policy_covers(policy, env) -> list[str]:
@@ -314,10 +328,14 @@ def main(args: Args) -> int:
                         ("--candidates", args.candidates), ("--camera-size", args.camera_size),
                         ("--video-size", args.video_size), ("--video-every", args.video_every)):
         at_least(flag, value, 1)
-    for flag, given, policy in (("--data", args.data is not None, "match"), ("--checkpoint", args.checkpoint is not None,
-                                "imagine"), ("--refine", args.refine != "none", "imagine")):
-        if given and args.policy != policy:
-            raise UsageError(f"{flag} is for --policy {policy}; this is --policy {args.policy}")
+    for flag, given, allowed in (("--data", args.data is not None, ("match",)),
+                                 ("--checkpoint", args.checkpoint is not None, ("imagine", "pose")),
+                                 ("--refine", args.refine != "none", ("imagine", "pose"))):
+        if given and args.policy not in allowed:
+            raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
+    if args.policy == "pose" and args.checkpoint is None:
+        raise UsageError("--policy pose needs --checkpoint (a folder with the pick and place models of "
+                         "`ms-imagine train --output pose`)")
     env_ids = resolve_env_ids(args.env_id)
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:
@@ -336,8 +354,8 @@ def main(args: Args) -> int:
             policies = [MatchPolicy.from_training_set(input_file("--data", args.data))] * args.runs
         except TrainingSetError as e:
             raise UsageError(f"--data: {e}") from None
-    if args.policy == "imagine":
-        policies = [load_policy(args.checkpoint, args.policy_seed + r, args.flow_steps, args.refine)
+    if args.policy in ("imagine", "pose"):
+        policies = [load_policy(args.checkpoint, args.policy_seed + r, args.flow_steps, args.refine, args.policy)
                     for r in range(args.runs)]
     results = []
     for env_id in env_ids:

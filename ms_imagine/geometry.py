@@ -28,6 +28,8 @@ __all__ = [
     "pose_to_matrix",
     "matrix_to_pose",
     "random_rotations",
+    "so3_exp",
+    "so3_log",
     "RigidFit",
     "rigid_fit",
     "DegenerateFitError",
@@ -206,6 +208,25 @@ def random_rotations(
     """n rotations (n, 3, 3) uniform on SO(3) (Haar measure): normalised 4-d Gaussians are uniform on S^3."""
     q = torch.randn(n, 4, generator=generator, dtype=torch.float64, device=device)
     return quat_to_matrix(q).to(dtype)
+
+
+@_numpy_in_numpy_out
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rotation vectors (axis * angle, rad) -> (..., 3, 3) rotations: the matrix exponential of [w]_x."""
+    zero = torch.zeros_like(w[..., 0])
+    K = torch.stack([zero, -w[..., 2], w[..., 1], w[..., 2], zero, -w[..., 0], -w[..., 1], w[..., 0], zero],
+                    dim=-1).reshape(*w.shape[:-1], 3, 3)
+    return torch.linalg.matrix_exp(K)
+
+
+@_numpy_in_numpy_out
+def so3_log(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors with angle in [0, pi] (scipy's, stable near pi)."""
+    from scipy.spatial.transform import Rotation
+
+    flat = R.detach().cpu().double().reshape(-1, 3, 3).numpy()
+    w = torch.from_numpy(Rotation.from_matrix(flat).as_rotvec())
+    return w.reshape(*R.shape[:-2], 3).to(R.dtype).to(R.device)
 
 
 # ---------------------------------------------------------------------------------------------------------------

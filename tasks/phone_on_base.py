@@ -67,7 +67,7 @@ class PhoneOnBaseEnv(ImagineTaskEnv):
     GROUP = "rlbench"
     SHORT_NAME = "phone-on-base"
     PAPER_ORDER = 0
-    PAPER = {"imagine": {1: 4.00, 5: 78.67, 10: 90.67}, "expert": 98.67}
+    PAPER = {"imagine": {1: 4.00, 5: 78.67, 10: 90.67}, "rpdiff": {10: 62.67}, "expert": 98.67}
 
     INSTRUCTIONS = (
         "put the phone on the base",

@@ -123,7 +123,7 @@ class PutKnifeInKnifeBlockEnv(ImagineTaskEnv):
     GROUP = "rlbench"
     SHORT_NAME = "insert-knife"
     PAPER_ORDER = 5
-    PAPER = {"imagine": {1: 0.0, 5: 38.67, 10: 42.67}, "expert": 90.6}
+    PAPER = {"imagine": {1: 0.0, 5: 38.67, 10: 42.67}, "rpdiff": {10: 2.67}, "expert": 90.6}
     # an insertion into a slot: straight-line execution, the attached box grown 1 cm for the arm's lag at the end of
     # the 22 cm knife, the place line at half speed
     EXEC_CONFIG = ExecConfig(lift_height=0.15, straight_lines=True, attach_margin=0.01, place_slow=2.0)

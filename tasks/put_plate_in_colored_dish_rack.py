@@ -150,7 +150,7 @@ class PutPlateInColoredDishRackEnv(ImagineTaskEnv):
     GROUP = "rlbench"
     SHORT_NAME = "put-plate"
     PAPER_ORDER = 2
-    PAPER = {"imagine": {1: 1.33, 5: 0.0, 10: 34.67}, "expert": 74.6}
+    PAPER = {"imagine": {1: 1.33, 5: 0.0, 10: 34.67}, "rpdiff": {10: 5.33}, "expert": 74.6}
     # RLBench's lift; the held plate is carried over the rack (ExecConfig.carry_height), with 8 mm of obstacle
     # clearance for the arm's tracking lag at speed
     EXEC_CONFIG = ExecConfig(lift_height=0.15, carry_height=0.42, obstacle_radius=0.008)

@@ -109,7 +109,7 @@ class PutToiletRollOnStandEnv(ImagineTaskEnv):
     GROUP = "rlbench"
     SHORT_NAME = "put-roll"
     PAPER_ORDER = 3
-    PAPER = {"imagine": {1: 2.78, 5: 1.39, 10: 23.61}, "expert": 56.0}
+    PAPER = {"imagine": {1: 2.78, 5: 1.39, 10: 23.61}, "rpdiff": {10: 0.0}, "expert": 56.0}
     # RLBench's lift; the held roll is carried over the stand, with 8 mm of obstacle clearance (as put-plate)
     EXEC_CONFIG = ExecConfig(lift_height=0.075, carry_height=0.40, obstacle_radius=0.008)
 

@@ -71,7 +71,13 @@ def test_eval_refuses_counts_below_one(flag, value):
 
 def test_eval_flags_of_another_policy_are_refused():
     assert_usage_error(run("eval", "--policy", "expert", "--data", "x.h5"), "--data", "--policy match")
-    assert_usage_error(run("eval", "--policy", "match", "--checkpoint", "ck"), "--checkpoint", "--policy imagine")
+    assert_usage_error(run("eval", "--policy", "match", "--checkpoint", "ck"), "--checkpoint",
+                       "--policy imagine / pose")
+    assert_usage_error(run("eval", "--policy", "pose"), "--policy pose needs --checkpoint")
+    # the shipped checkpoints are imagination models: not a pose baseline
+    shipped = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints"
+    assert_usage_error(run("eval", "--policy", "pose", "--checkpoint", shipped, "-n", "1"),
+                       "--policy pose needs 'pose'")
 
 
 def test_unknown_env_id_names_the_choices():

@@ -24,7 +24,7 @@ from ms_imagine.dataset import ImagineDataset, Sample, make_toy_set, read_traini
 from ms_imagine.geometry import rotation_angle_deg, transform_points
 
 from .config import get_config
-from .model import ImaginationModel
+from .model import make_model
 from .policy import Policy
 from .train import Args as TrainArgs
 from .train import collate
@@ -80,7 +80,7 @@ def step_time(config: str, kind: str, data: Path, steps: int = 20, warmup: int =
     ds = ImagineDataset(data, kind, cfg.num_points, cfg.voxel_size,
                         rotate_a=not (kind == "pick" and cfg.pick_gripper_canonical), place_frame=cfg.place_frame,
                                  frame_flips=cfg.frame_flips)
-    model = ImaginationModel(cfg, kind).to(device)
+    model = make_model(cfg, kind).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
     t_step, t_data = [], []
     for i in range(warmup + steps):

@@ -17,7 +17,8 @@ from typing import Any
 import torch
 
 from .config import ConfigMismatchError, ImagineConfig
-from .model import ImaginationModel
+from .model import ImaginationModel, make_model
+from .pose import PoseModel
 
 __all__ = ["FORMAT", "VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "model_from_checkpoint",
            "check_config", "resolve_checkpoint"]
@@ -38,10 +39,10 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, *, step: in
                     gripper: dict | None = None, tcp_in_gripper: torch.Tensor | None = None,
                     optimizer: torch.optim.Optimizer | None = None, rng: dict | None = None,
                     extra: dict | None = None) -> Path:
-    """Atomically write a checkpoint of `model` (an ImaginationModel, or DDP around one)."""
+    """Atomically write a checkpoint of `model` (an ImaginationModel or a PoseModel, or DDP around one)."""
     m = _unwrap(model)
-    if not isinstance(m, ImaginationModel):
-        raise TypeError(f"save_checkpoint needs an ImaginationModel; got {type(m).__name__}")
+    if not isinstance(m, (ImaginationModel, PoseModel)):
+        raise TypeError(f"save_checkpoint needs an ImaginationModel or a PoseModel; got {type(m).__name__}")
     ckpt: dict[str, Any] = {
         "format": FORMAT,
         "version": VERSION,
@@ -118,7 +119,7 @@ def check_config(saved: ImagineConfig, expected: ImagineConfig, where: str = "ch
 
 def model_from_checkpoint(ckpt: dict | str | os.PathLike, expected_config: ImagineConfig | None = None,
                           kind: str | None = None, map_location: str | torch.device = "cpu",
-                          config_overrides: dict | None = None) -> ImaginationModel:
+                          config_overrides: dict | None = None) -> ImaginationModel | PoseModel:
     """Build the model a checkpoint describes and load its weights.
 
     expected_config / kind: raise ConfigMismatchError / ValueError when the checkpoint does not match them.
@@ -140,7 +141,7 @@ def model_from_checkpoint(ckpt: dict | str | os.PathLike, expected_config: Imagi
         check_config(cfg, expected_config, where)
     if kind is not None and ckpt["kind"] != kind:
         raise ValueError(f"{where} is a {ckpt['kind']!r} model; a {kind!r} model was asked for")
-    model = ImaginationModel(cfg, ckpt["kind"])
+    model = make_model(cfg, ckpt["kind"])
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as e:

@@ -24,7 +24,7 @@ from .encoders import PointEncoder
 from .generator import make_generator
 from .language import LanguageEncoder
 
-__all__ = ["ImaginationModel", "KINDS"]
+__all__ = ["ImaginationModel", "KINDS", "make_model"]
 
 KINDS = ("pick", "place")
 
@@ -125,3 +125,12 @@ class ImaginationModel(nn.Module):
             if traj is not None:
                 traj.append(x.clone())
         return (x, traj) if return_trajectory else x
+
+
+def make_model(cfg: ImagineConfig, kind: str) -> nn.Module:
+    """The model a config describes: an ImaginationModel (output "points") or the pose baseline (output "pose")."""
+    if cfg.output == "pose":
+        from .pose import PoseModel
+
+        return PoseModel(cfg, kind)
+    return ImaginationModel(cfg, kind)

@@ -67,6 +67,9 @@ class Args:
     """torch CPU threads (default: torch's choice)."""
     clip_path: str | None = None
     """Use the CLIP ViT-B/32 text encoder from this local path instead of the built-in hashed one."""
+    output: Literal["points", "pose"] | None = None
+    """Override what the model generates: "points" (the Imagination Policy) or "pose" (the direct relative-pose
+    baseline, RPDiff-style: loaded by `ms-imagine eval --policy pose`)."""
     encoder_frame: Literal["none", "pca"] | None = None
     """Override the config's encoder input frame (ablation: "none" = raw xyz + SO(3) augmentation only, the place
     target in the world frame: the paper's recipe)."""
@@ -132,7 +135,7 @@ def main(args: Args) -> dict:
 
     from .checkpoint import CheckpointError, check_config, load_checkpoint, save_checkpoint
     from .config import ConfigMismatchError, ImagineConfig, get_config
-    from .model import ImaginationModel
+    from .model import make_model
     from .policy import auto_device
 
     _check(args)
@@ -159,6 +162,8 @@ def main(args: Args) -> dict:
         overrides["num_points"] = args.num_points
     if args.clip_path is not None:
         overrides.update(language="clip", clip_path=args.clip_path)
+    if args.output is not None:
+        overrides["output"] = args.output
     if args.encoder_frame is not None:
         overrides["encoder_frame"] = args.encoder_frame
         if args.encoder_frame == "none":  # raw xyz: no PCA frames to compute or to express the place target in
@@ -213,7 +218,7 @@ def main(args: Args) -> dict:
         gripper = {"points": torch.from_numpy(g_points), "hold": torch.from_numpy(g_hold)}
         tcp_in_gripper = dataset.tcp_in_gripper()
 
-    model = ImaginationModel(cfg, args.kind).to(device)
+    model = make_model(cfg, args.kind).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, schedule = 0, args.steps  # the schedule's length: a resumed run keeps the original one
     if resume is not None:
