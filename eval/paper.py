@@ -5,7 +5,15 @@ RLBench rows: success (%) on 25 test episodes, the mean of 3 runs, with 1, 5 or 
 
 from __future__ import annotations
 
-__all__ = ["short_name", "paper_success", "rlbench_order"]
+__all__ = ["short_name", "paper_success", "paper_stages", "paper_row", "task_group", "rlbench_order"]
+
+_PAPER_ROWS = {"expert": "expert", "pose": "rpdiff"}
+
+
+def paper_row(policy: str) -> str:
+    """The paper's row to put beside an evaluation of ``policy``: the key-frame expert's for the expert, RPDiff's for
+    the direct-pose baseline, the Imagination Policy's otherwise."""
+    return _PAPER_ROWS.get(policy, "imagine")
 
 
 def _cls(env_id: str):
@@ -32,6 +40,22 @@ def paper_success(env_id: str, policy: str, demos: int | None = 10) -> float | N
     if policy == "expert":
         return paper.get("expert")
     return paper.get(policy, {}).get(demos)
+
+
+def paper_stages(env_id: str) -> dict:
+    """The paper's per-stage success (%) of a multi-stage task (e.g. the chairs' cycles); {} where it gives none."""
+    try:
+        return dict(_cls(env_id).PAPER.get("stages", {}))
+    except KeyError:
+        return {}
+
+
+def task_group(env_id: str) -> str:
+    """The task's group (ms_imagine.tasks.registry.TASK_GROUPS); "other" for a task this package does not have."""
+    try:
+        return _cls(env_id).GROUP
+    except KeyError:
+        return "other"
 
 
 def rlbench_order() -> list[str]:

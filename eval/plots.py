@@ -67,17 +67,18 @@ def success_bar_chart(results: list[dict], policy: str, path: Path, demos: int =
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ms_imagine.eval.paper import paper_success, short_name
+    from ms_imagine.eval.paper import paper_row, paper_success, short_name
 
     names = [short_name(r["env_id"]) for r in results]
     ours = [100 * r["success_once"] for r in results]
     err = [100 * r["std_err"] for r in results]
-    paper = [paper_success(r["env_id"], policy, demos) for r in results]
+    row = paper_row(policy)
+    paper = [paper_success(r["env_id"], row, demos) for r in results]
     x = np.arange(len(results))
     fig, ax = plt.subplots(figsize=(1.4 * len(results) + 2, 3.8))
     ax.bar(x - 0.2, ours, 0.4, yerr=err, label=f"ms-imagine ({policy})", color="tab:orange")
     ax.bar(x + 0.2, [p if p is not None else 0 for p in paper], 0.4,
-           label="paper" + ("" if policy == "expert" else f" ({demos} demos)"), color="tab:gray")
+           label=f"paper, {row}" + ("" if row == "expert" else f" ({demos} demos)"), color="tab:gray")
     ax.set_xticks(x, names, rotation=20, fontsize=8)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)

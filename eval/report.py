@@ -1,6 +1,6 @@
 """`ms-imagine report`: evaluation JSONs (`ms-imagine eval --json`) -> markdown tables, the paper's figures beside ours.
 
-    ms-imagine report runs/bench/experts.json [more.json ...] [--demos 10]
+    ms-imagine report runs/bench/experts.json [more.json or a folder of them ...] [--demos 10] [--merge]
 
 One table per file: each task's successes out of its episodes, success_once with its standard error, success_at_end,
 the mean episode length and wall time, how the failures ended (the stage that could not be planned, or "executed"
@@ -16,11 +16,11 @@ import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import tyro
 
-from ms_imagine.usage import UsageError, input_file, run
+from ms_imagine.usage import UsageError, input_file, output_file, run
 
 __all__ = ["Args", "main", "markdown_table"]
 
@@ -28,9 +28,14 @@ __all__ = ["Args", "main", "markdown_table"]
 @dataclass
 class Args:
     results: Annotated[list[str], tyro.conf.Positional]
-    """JSON files written by `ms-imagine eval --json`"""
+    """JSON files written by `ms-imagine eval --json`, or folders of them"""
     demos: int = 10
     """the paper's column for learned policies: its figure with this many demos"""
+    merge: bool = False
+    """the tasks of all the files together (an evaluation split over several processes), one table per task group
+    (the paper's tables: rlbench, real-robot, long-horizon, articulated); the files must share a policy"""
+    chart: Optional[str] = None
+    """also write a bar chart (PNG) of every task's success beside the paper's figure"""
 
 
 def _failures(episodes: list[dict]) -> str:
@@ -39,18 +44,24 @@ def _failures(episodes: list[dict]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(ends.items())) or "-"
 
 
-PAPER_ROWS = {"expert": "expert", "pose": "rpdiff"}  # --policy -> the paper's row to compare with (else "imagine")
+def _stages(ours: dict, paper: dict) -> str:
+    def fmt(k):
+        return f"{k} {100 * ours[k]:.1f}" + (f" ({paper[k]:.2f})" if k in paper else "")
+
+    return ", ".join(fmt(k) for k in ours) or "-"
 
 
 def markdown_table(data: dict, demos: int = 10) -> str:
-    from ms_imagine.eval.paper import paper_success, short_name
+    from ms_imagine.eval.paper import paper_row as row_of, paper_stages, paper_success, short_name
 
     tasks = data["tasks"] if "tasks" in data else [data]
     policy = data.get("policy") or tasks[0].get("policy")
-    paper_row = PAPER_ROWS.get(policy, "imagine")
+    paper_row = row_of(policy)
     paper_col = "paper, expert" if paper_row == "expert" else f"paper, {paper_row} ({demos} demos)"
+    staged = any(t.get("stages") for t in tasks)
     lines = [f"| task | successes | success_once | success_at_end | episode_len | wall s / episode | failures | "
-             f"{paper_col} |", "|---|---|---|---|---|---|---|---|"]
+             f"{paper_col} |" + (" stages (paper, imagine) |" if staged else ""), "|---|---|---|---|---|---|---|---|" +
+             ("---|" if staged else "")]
     means = []
     for t in tasks:
         eps = t["episodes"]
@@ -60,22 +71,50 @@ def markdown_table(data: dict, demos: int = 10) -> str:
         means.append(t["success_once"])
         lines.append(f"| {short_name(t['env_id'])} | {k}/{len(eps)} | {100 * t['success_once']:.1f} +- "
                      f"{100 * t['std_err']:.1f} | {100 * t['success_at_end']:.1f} | {t['episode_len']:.0f} | "
-                     f"{wall:.1f} | {_failures(eps)} | {'-' if paper is None else f'{paper:.2f}'} |")
+                     f"{wall:.1f} | {_failures(eps)} | {'-' if paper is None else f'{paper:.2f}'} |" +
+                     (f" {_stages(t.get('stages') or {}, paper_stages(t['env_id']))} |" if staged else ""))
     if len(tasks) > 1:
-        lines.append(f"| mean | | {100 * sum(means) / len(means):.1f} | | | | | |")
+        lines.append(f"| mean | | {100 * sum(means) / len(means):.1f} | | | | | |" + (" |" if staged else ""))
     return "\n".join(lines)
 
 
+def _read(path: Path) -> dict:
+    try:
+        data = json.loads(Path(input_file("results", path)).read_text())
+    except json.JSONDecodeError as e:
+        raise UsageError(f"{path}: not an evaluation JSON ({e})") from None
+    if not isinstance(data, dict) or ("tasks" not in data and "episodes" not in data):
+        raise UsageError(f"{path}: not an evaluation JSON (no tasks or episodes)")
+    return data
+
+
 def main(args: Args) -> int:
-    for path in args.results:
-        try:
-            data = json.loads(Path(input_file("results", path)).read_text())
-        except json.JSONDecodeError as e:
-            raise UsageError(f"{path}: not an evaluation JSON ({e})") from None
-        if "tasks" not in data and "episodes" not in data:
-            raise UsageError(f"{path}: not an evaluation JSON (no tasks or episodes)")
-        print(f"{path} (policy {data.get('policy')}):\n")
+    paths: list[Path] = []
+    for given in map(Path, args.results):
+        found = sorted(given.glob("*.json")) if given.is_dir() else [given]
+        if given.is_dir() and not found:
+            raise UsageError(f"results: {given} holds no .json files")
+        paths += found
+    if args.chart is not None:
+        output_file("--chart", args.chart)
+    loaded = [(str(p), _read(p)) for p in paths]
+    every = [t for _, d in loaded for t in (d["tasks"] if "tasks" in d else [d])]
+    if args.merge:
+        from ms_imagine.eval.paper import task_group
+        from ms_imagine.tasks.registry import TASK_GROUPS
+
+        policies = sorted({str(t.get("policy")) for t in every})
+        if len(policies) > 1:
+            raise UsageError(f"--merge: the files hold several policies ({', '.join(policies)}); merge one at a time")
+        groups = {g: [t for t in every if task_group(t["env_id"]) == g] for g in (*TASK_GROUPS, "other")}
+        loaded = [(f"{g} ({len(ts)} tasks)", dict(policy=policies[0], tasks=ts)) for g, ts in groups.items() if ts]
+    for title, data in loaded:
+        print(f"{title}, policy {data.get('policy')}:\n")
         print(markdown_table(data, args.demos) + "\n")
+    if args.chart is not None:
+        from ms_imagine.eval.plots import success_bar_chart
+
+        print(f"wrote {success_bar_chart(every, str(every[0].get('policy')), Path(args.chart), args.demos)}")
     return 0
 
 

@@ -242,6 +242,14 @@ def test_report_turns_evaluation_jsons_into_markdown(tmp_path):
     path.write_text(json.dumps(task))
     out = run("report", path)
     assert out.returncode == 0 and "phone-on-base" in out.stdout
+    (tmp_path / "halves").mkdir()
+    for name, env_id in (("a.json", "PhoneOnBase-v1"), ("b.json", "StackWine-v1")):
+        (tmp_path / "halves" / name).write_text(json.dumps({**task, "env_id": env_id}))
+    out = run("report", tmp_path / "halves", "--merge", "--chart", tmp_path / "chart.png")  # split evaluation
+    assert out.returncode == 0 and out.stdout.count("| mean |") == 1 and "| stack-wine |" in out.stdout
+    assert (tmp_path / "chart.png").stat().st_size > 1000
+    (tmp_path / "halves" / "c.json").write_text(json.dumps({**task, "policy": "match"}))
+    assert_usage_error(run("report", tmp_path / "halves", "--merge"), "--merge", "several policies")
     (tmp_path / "bad.json").write_text("{}")
     assert_usage_error(run("report", tmp_path / "bad.json"), "not an evaluation JSON")
 
