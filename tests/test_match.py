@@ -69,6 +69,26 @@ def test_a_match_on_a_training_episode_reproduces_its_keyframes(phone_training_s
         np.testing.assert_allclose(im.pose, im.motion @ tcp)
 
 
+def test_an_unseen_instruction_falls_back_to_the_demos_with_the_most_words_in_common():
+    """No demo has the instruction: the candidates are the demos whose instruction is nearest in words (the same
+    task with another colour), not every demo of the key-frame kind."""
+    from ms_imagine.dataset import Sample
+    from ms_imagine.policy.match import MatchPolicy
+
+    cloud = np.zeros((8, 6), np.float32)
+
+    def sample(instruction, episode):
+        return Sample(pa=cloud, pb=cloud, Ta=np.eye(4, dtype=np.float32), Tb=np.eye(4, dtype=np.float32),
+                      pab=np.zeros((16, 3), np.float32), kind="place", instruction=instruction, env_id="Toy-v1",
+                      episode_id=episode)
+
+    policy = MatchPolicy([sample("put the plate in the red rack", 0), sample("put the plate in the blue rack", 1),
+                          sample("stack the wine bottle", 2)])
+    near = policy._candidates("place", "place: put the plate in the green rack")
+    assert sorted(d.sample.episode_id for d in near) == [0, 1]
+    assert [d.sample.episode_id for d in policy._candidates("place", "place: put the plate in the red rack")] == [0]
+
+
 def test_eval_match_needs_its_data(tmp_path):
     from ms_imagine.eval import run as R
     from ms_imagine.usage import UsageError

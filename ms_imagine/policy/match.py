@@ -6,7 +6,7 @@ stored demo clouds and reuse the demo's key-frame.
     place = policy.predict_place(P_a, P_b, "put the phone on the base", tcp, stage="place")
 
 For one key-frame it takes the demo samples of the same kind with the same conditioning text (the same instruction;
-all samples of that kind where none has it), registers each demo's P_b onto the observed P_b (T_B) and, for place
+where none has it, the samples whose instruction shares the most words with it), registers each demo's P_b onto the observed P_b (T_B) and, for place
 and preplace, each demo's P_a onto the observed P_a (T_A) (ms_imagine.point_registration), and ranks the demos by
 the registration fit (place: the smaller of the two fits). A demo's targets T_a, T_b then carry over to the observed
 clouds as T_a T_A^-1 and T_b T_B^-1, and the actions are the imagination policy's (ms_imagine.geometry.pick_action,
@@ -92,10 +92,19 @@ class MatchPolicy:
         return key
 
     def _candidates(self, kind: str, text: str) -> list[_Demo]:
+        """The demos of this key-frame kind with the same conditioning text; where none has it, those whose text shares
+        the most words with it (Jaccard overlap): the same task's demos with another colour or object name, not every
+        task's."""
         same_kind = [d for d in self.demos if d.sample.kind == kind]
         if not same_kind:
             raise RuntimeError(f"the match policy's demos have no {kind!r} samples")
-        return [d for d in same_kind if d.text == text] or same_kind
+        exact = [d for d in same_kind if d.text == text]
+        if exact:
+            return exact
+        words = set(text.split())
+        overlap = [len(words & set(d.text.split())) / len(words | set(d.text.split())) for d in same_kind]
+        best = max(overlap)
+        return [d for d, o in zip(same_kind, overlap) if o == best]
 
     def _fit(self, demo_key: str, demo_cloud: np.ndarray, observed_key: str) -> Fit:
         """The registration of a demo cloud onto an observed one, computed once per pair: the three key-frames of a
