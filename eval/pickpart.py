@@ -196,21 +196,17 @@ def file_observations(path: str, runs: int) -> Iterator[Observation]:
 
 
 def checkpoint_paths(root: Optional[str], kinds) -> dict[str, Path]:
+    from ms_imagine.eval.run import checkpoint_paths as in_folder
+
     folder = Path(root) if root else DEFAULT_CHECKPOINT
     if not folder.is_dir():
         raise FileNotFoundError(
             f"no pick-part checkpoint folder {folder}; pass --checkpoint DIR holding pick.pt / place.pt or the "
             "training folders pick/ and place/ (BENCHMARKS.md, pick-part, has the commands that train them)")
-    out = {}
-    for kind in kinds:
-        for cand in (folder / f"{kind}.pt", folder / kind):
-            if cand.exists():
-                out[kind] = cand
-                break
-        else:
-            raise FileNotFoundError(f"no {kind} checkpoint in {folder} (expected {kind}.pt or a {kind}/ training "
-                                    f"folder; --kinds chooses the rows)")
-    return out
+    try:
+        return in_folder(str(folder), kinds)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{e}; --kinds chooses the rows") from None
 
 
 def _summary(values: list[float], scale: float = 1.0) -> dict:

@@ -39,7 +39,8 @@ class Args:
     """imagine: the Imagination Policy of --checkpoint; match: registration to the demos of --demos; pose: the direct
     relative-pose baseline of --checkpoint"""
     checkpoint: Optional[str] = None
-    """--policy imagine / pose: folder with pick.pt / place.pt (imagine's default: the shipped checkpoints)"""
+    """--policy imagine / pose: folder with pick.pt and / or place.pt, or the training folders pick/ and place/
+    (imagine's default: the shipped checkpoints); only the key-frames of the models it holds are scored"""
     demos: Optional[str] = None
     """--policy match: the training set whose demos it registers to"""
     flow_steps: Optional[int] = None
@@ -85,7 +86,7 @@ def _policy(args: Args):
 
     if args.policy == "pose" and args.checkpoint is None:
         raise UsageError("--policy pose needs --checkpoint (the models of `ms-imagine train --output pose`)")
-    return load_policy(args.checkpoint, args.seed, args.flow_steps, args.refine, args.policy)
+    return load_policy(args.checkpoint, args.seed, args.flow_steps, args.refine, args.policy, required=False)
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -129,6 +130,11 @@ def main(args: Args) -> int:
     tcp_in_gripper = getattr(policy, "tcp_in_gripper", None)
     tcp_in_gripper = np.eye(4) if tcp_in_gripper is None else np.asarray(tcp_in_gripper, dtype=np.float64)
     rows, t0 = [], time.time()
+    has = {"pick": getattr(policy, "pick_model", True) is not None,  # (the match policy has every kind)
+           "place": getattr(policy, "place_model", True) is not None}
+    samples = [s for s in samples if has["pick" if s.kind == "pick" else "place"]]
+    if not samples:
+        raise UsageError(f"--data {args.data}: no key-frames of the kinds this checkpoint has models for")
     for s in samples[: args.limit]:
         pb = s.pb[:, :3].astype(np.float64)
         if s.kind == "pick":

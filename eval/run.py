@@ -86,32 +86,40 @@ class Args:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def checkpoint_paths(checkpoint: Optional[str]) -> tuple[Path, Path]:
-    root = Path(checkpoint) if checkpoint else CHECKPOINT_DIR
-    found = []
-    for kind in ("pick", "place"):
+def checkpoint_paths(checkpoint: Optional[str], kinds=("pick", "place"), default: Path = CHECKPOINT_DIR,
+                     required: bool = True) -> dict[str, Path]:
+    """{kind: its checkpoint} in a folder (default: `default`): KIND.pt or a KIND/ training folder.  A kind that is
+    missing is a FileNotFoundError, unless not `required` (then it is left out)."""
+    root = Path(checkpoint) if checkpoint else default
+    found = {}
+    for kind in kinds:
         for cand in (root / f"{kind}.pt", root / kind):
             if cand.exists():
-                found.append(cand)
+                found[kind] = cand
                 break
         else:
-            raise FileNotFoundError(f"no {kind} checkpoint in {root} (expected {kind}.pt or a {kind}/ training folder)")
-    return found[0], found[1]
+            if required:
+                raise FileNotFoundError(f"no {kind} checkpoint in {root} (expected {kind}.pt or a {kind}/ training "
+                                        f"folder)")
+    if not found:
+        raise FileNotFoundError(f"no {' or '.join(kinds)} checkpoint in {root}")
+    return found
 
 
 POLICY_OUTPUTS = {"imagine": "points", "pose": "pose"}  # --policy -> the models' ImagineConfig.output
 
 
 def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int], refine: str = "none",
-                policy: str = "imagine"):
-    """The pick + place Policy of a checkpoint folder; an unreadable or mismatched checkpoint, or models of another
-    --policy, is a UsageError."""
+                policy: str = "imagine", required: bool = True):
+    """The pick + place Policy of a checkpoint folder (not `required`: whichever of the two it holds); an unreadable
+    or mismatched checkpoint, or models of another --policy, is a UsageError."""
     from ms_imagine.policy.checkpoint import CheckpointError
     from ms_imagine.policy.policy import Policy
 
     try:
-        pick, place = checkpoint_paths(checkpoint)
-        loaded = Policy.from_checkpoints(pick=pick, place=place, seed=seed, steps=steps, refine=refine)
+        paths = checkpoint_paths(checkpoint, required=required)
+        loaded = Policy.from_checkpoints(pick=paths.get("pick"), place=paths.get("place"), seed=seed, steps=steps,
+                                         refine=refine)
     except FileNotFoundError as e:
         raise UsageError(f"--checkpoint: {e}") from None
     except (CheckpointError, ValueError) as e:  # not a checkpoint, a pick model where the place one belongs, ...
