@@ -48,22 +48,6 @@ def _split(xyz: np.ndarray, rgb: np.ndarray, seg: np.ndarray, base, env_idx: int
     return out
 
 
-def observe(env, obs_mode: str = "pointcloud") -> dict:
-    """The current observation of ``env`` in ``obs_mode``, whatever obs_mode the env was made with (the cameras
-    exist in every mode). Does not step the simulation."""
-    from mani_skill.envs.utils.observations import parse_obs_mode_to_struct
-
-    base = env.unwrapped
-    if base._obs_mode == obs_mode:
-        return base.get_obs()
-    saved = base._obs_mode, base.obs_mode_struct
-    try:
-        base._obs_mode, base.obs_mode_struct = obs_mode, parse_obs_mode_to_struct(obs_mode)
-        return base.get_obs()
-    finally:
-        base._obs_mode, base.obs_mode_struct = saved
-
-
 def segment_roles(obs: dict, env, env_idx: int = 0, roles=None) -> dict[str, np.ndarray]:
     """Per-role world clouds from an obs_mode "pointcloud" observation.
 
@@ -121,6 +105,8 @@ def observe(env, obs_mode: str = "pointcloud") -> dict:
     from mani_skill.envs.utils.observations import parse_obs_mode_to_struct
 
     base = env.unwrapped
+    if base._obs_mode == obs_mode:
+        return base.get_obs()
     saved = base._obs_mode, base.obs_mode_struct
     base._obs_mode, base.obs_mode_struct = obs_mode, parse_obs_mode_to_struct(obs_mode)
     try:

@@ -170,7 +170,6 @@ class PlugFlowerEnv(RealRobotTaskEnv):
         planned one) approaches horizontally along world -y if the hand's x axis then points down the stem, along +y
         if it points up (the Panda's wrist reaches those from the side, with joint 7 mid-range; a horizontal approach
         straight away from the robot is out of its reach here)."""
-        dev = self.device
         R_ot = self.object_in_tcp().to_transformation_matrix()[:, :3, :3]  # flower axes in TCP coordinates
         v = R_ot[:, :, 2]  # the stem direction in TCP coordinates
         ez = torch.zeros_like(v)
