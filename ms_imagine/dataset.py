@@ -222,12 +222,14 @@ def dense_frame(xyz: torch.Tensor) -> torch.Tensor:
 
 def preprocess_cloud(points: torch.Tensor | np.ndarray, num_points: int, voxel_size: float = 0.004,
                      rotation: torch.Tensor | None = None, generator: torch.Generator | None = None,
-                     with_frame: bool = False):
+                     with_frame: bool = False, draws: int | None = None):
     """Centre, optionally rotate, voxel-downsample and resample one cloud.
 
     points (n, C) with xyz first -> (cloud (num_points, C) float32: xyz centred (then rotated), other columns as
     given; idx (num_points,) long: the rows of `points` used; centroid (3,) float64 of the input xyz), plus, with
-    with_frame, the (3, 3) `dense_frame` of the voxelised cloud.
+    with_frame, the (3, 3) `dense_frame` of the voxelised cloud.  draws=K: K independent resamplings of the one
+    voxelised cloud, cloud (K, num_points, C) and idx (K, num_points) (the voxel grid and the frame are computed
+    once).
     """
     p = torch.as_tensor(np.asarray(points) if isinstance(points, np.ndarray) else points).double()
     if p.ndim != 2 or p.shape[1] < 3 or p.shape[0] == 0:
@@ -241,10 +243,13 @@ def preprocess_cloud(points: torch.Tensor | np.ndarray, num_points: int, voxel_s
     if voxel_size and voxel_size > 0:
         aug = voxel_downsample(aug, voxel_size)
     frame = dense_frame(aug[:, :3]) if with_frame else None
-    aug = resample(aug, num_points, generator=generator)
+    if draws is None:
+        aug = resample(aug, num_points, generator=generator)
+    else:
+        aug = torch.stack([resample(aug, num_points, generator=generator) for _ in range(draws)])
     if with_frame:
-        return aug[:, :-1].float(), aug[:, -1].long(), c, frame
-    return aug[:, :-1].float(), aug[:, -1].long(), c
+        return aug[..., :-1].float(), aug[..., -1].long(), c, frame
+    return aug[..., :-1].float(), aug[..., -1].long(), c
 
 
 class ImagineDataset(Dataset):

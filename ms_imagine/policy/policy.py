@@ -133,9 +133,6 @@ class Policy:
         return list(((self.info.get(kind) or {}).get("data_summary") or {}).get("texts", []))
 
     # --- helpers -------------------------------------------------------------------------------------------------
-    def _prep(self, model: ImaginationModel, cloud: torch.Tensor):
-        vs = model.cfg.voxel_size if self.voxel_size is None else self.voxel_size
-        return preprocess_cloud(cloud, model.cfg.num_points, vs, generator=self.generator, with_frame=True)
 
     def _sample(self, model, pa_c, pb_c, text, steps, a_hold=None, frames=None):
         """pa_c (K, n_a, 6), pb_c (K, n_b, 6) -> generated (K, n_a + n_b, 3) float64, steps: one batched generation."""
@@ -147,13 +144,15 @@ class Policy:
         return gen.double().cpu(), steps
 
     def _draws(self, model, cloud: torch.Tensor, k: int):
-        """k independent preprocessings (resampling draws) of one cloud: (K, N, C), (K, N) rows, centroid,
+        """k independent resampling draws of one cloud, voxelised once: (K, N, C), (K, N) rows, centroid,
         (K, 3, 3) frames."""
-        drawn = [self._prep(model, cloud) for _ in range(k)]
-        frames = torch.stack([d[3] for d in drawn])
+        vs = model.cfg.voxel_size if self.voxel_size is None else self.voxel_size
+        clouds, rows, c, frame = preprocess_cloud(cloud, model.cfg.num_points, vs, generator=self.generator,
+                                                  with_frame=True, draws=k)
+        frames = frame.expand(k, 3, 3)
         if model.cfg.frame_flips:  # frame averaging: the candidates run in the frame set's members in turn
             frames = flipped(frames, torch.arange(k) % SIGN_FLIPS.shape[0])
-        return torch.stack([d[0] for d in drawn]), torch.stack([d[1] for d in drawn]), drawn[0][2], frames
+        return clouds, rows, c, frames.contiguous()
 
     def _refined(self, observed: torch.Tensor, imagined: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
         """(K, n, 3) observed (centred) and imagined points, (K, 4, 4) Kabsch fits -> the fits, ICP-refined where
