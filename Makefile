@@ -14,7 +14,8 @@ test: setup
 quickstart: setup
 	$(CLI) quickstart
 
-# make bench [SECTIONS="experts shipped pickpart flow-steps demo-table"] (default: all but demo-table)
+# make bench [SECTIONS="experts match poses frames shipped pickpart flow-steps demo-table pose-table"]
+# (default: all but demo-table and pose-table; .ci/bench says what each one runs)
 bench: setup
 	bash .ci/bench $(SECTIONS)
 
