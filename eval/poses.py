@@ -85,7 +85,7 @@ def _policy(args: Args):
     from ms_imagine.eval.run import load_policy
 
     if args.policy == "pose" and args.checkpoint is None:
-        raise UsageError("--policy pose needs --checkpoint (the models of `ms-imagine train --output pose`)")
+        raise UsageError("--policy pose needs --checkpoint (the models of `ms-imagine train --predicts pose`)")
     return load_policy(args.checkpoint, args.seed, args.flow_steps, args.refine, args.policy, required=False)
 
 

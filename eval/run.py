@@ -44,7 +44,7 @@ class Args:
     policy: Literal["imagine", "expert", "match", "pose"] = "imagine"
     """imagine: the Imagination Policy; expert: the ground-truth key-frame poses (the paper's upper bound); match: the
     training-free baseline that registers the observed clouds to the demos of --data; pose: the direct relative-pose
-    baseline of --checkpoint (`ms-imagine train --output pose`)"""
+    baseline of --checkpoint (`ms-imagine train --predicts pose`)"""
     data: Optional[str] = None
     """--policy match: the training set (`ms-imagine demos convert`) whose demos it registers to"""
     checkpoint: Optional[str] = None
@@ -106,7 +106,7 @@ def checkpoint_paths(checkpoint: Optional[str], kinds=("pick", "place"), default
     return found
 
 
-POLICY_OUTPUTS = {"imagine": "points", "pose": "pose"}  # --policy -> the models' ImagineConfig.output
+POLICY_PREDICTS = {"imagine": "points", "pose": "pose"}  # --policy -> the models' ImagineConfig.predicts
 
 
 def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int], refine: str = "none",
@@ -124,12 +124,12 @@ def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int], refi
         raise UsageError(f"--checkpoint: {e}") from None
     except (CheckpointError, ValueError) as e:  # not a checkpoint, a pick model where the place one belongs, ...
         raise UsageError(f"--checkpoint: {e}") from None
-    want = POLICY_OUTPUTS[policy]
+    want = POLICY_PREDICTS[policy]
     for kind, info in loaded.info.items():
-        output = info["config"].get("output", "points")
-        if output != want:
-            other = next(k for k, v in POLICY_OUTPUTS.items() if v == output)
-            raise UsageError(f"--checkpoint: {info['path']} is a {other!r} model (output {output!r}); "
+        predicts = info["config"].get("predicts", "points")
+        if predicts != want:
+            other = next(k for k, v in POLICY_PREDICTS.items() if v == predicts)
+            raise UsageError(f"--checkpoint: {info['path']} is a {other!r} model (it predicts {predicts!r}); "
                              f"--policy {policy} needs {want!r} models")
     return loaded
 
@@ -343,7 +343,7 @@ def main(args: Args) -> int:
             raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
     if args.policy == "pose" and args.checkpoint is None:
         raise UsageError("--policy pose needs --checkpoint (a folder with the pick and place models of "
-                         "`ms-imagine train --output pose`)")
+                         "`ms-imagine train --predicts pose`)")
     env_ids = resolve_env_ids(args.env_id)
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:

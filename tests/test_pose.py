@@ -4,7 +4,7 @@
 - the model always outputs a proper rigid transform: the P_b part of its goal cloud is a rotation (det +1) and a
   translation of the input, whatever the weights and the number of steps;
 - its training targets are the imagination model's (the same items, the pose fitted exactly);
-- trained by `ms-imagine train --output pose`, it loads into the same Policy and is told apart from an imagination
+- trained by `ms-imagine train --predicts pose`, it loads into the same Policy and is told apart from an imagination
   checkpoint by `ms-imagine eval --policy`.
 """
 
@@ -24,7 +24,7 @@ from ms_imagine.usage import UsageError
 
 torch.set_num_threads(1)
 
-TINY = dict(num_points=64, encoder_channels=(32, 32), encoder_global=32, gen_channels=(32, 32), output="pose")
+TINY = dict(num_points=64, encoder_channels=(32, 32), encoder_global=32, gen_channels=(32, 32), predicts="pose")
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +100,9 @@ def test_pose_model_trains_loads_and_is_its_own_policy(tmp_path, toy):
     from ms_imagine.eval.run import load_policy
 
     pick_pt = train_main(TrainArgs(data=[toy[0]], kind="pick", steps=3, out=tmp_path / "pick", batch_size=2,
-                                   num_points=64, output="pose", quiet=True))["model"]
+                                   num_points=64, predicts="pose", quiet=True))["model"]
     place_pt = train_main(TrainArgs(data=[toy[1]], kind="place", steps=3, out=tmp_path / "place", batch_size=2,
-                                    num_points=64, output="pose", quiet=True))["model"]
+                                    num_points=64, predicts="pose", quiet=True))["model"]
     policy = Policy.from_checkpoints(pick=pick_pt, place=place_pt, steps=3)
     assert isinstance(policy.pick_model, PoseModel) and isinstance(policy.place_model, PoseModel)
     rng = np.random.default_rng(0)

@@ -18,7 +18,7 @@ _FRAMES = ("none", "pca")
 _LANGUAGES = ("hashed", "clip")
 _SCHEDULES = ("cosine", "exponential", "constant")
 _PLACE_FRAMES = ("world", "placement")
-_OUTPUTS = ("points", "pose")
+_PREDICTS = ("points", "pose")
 
 
 class ConfigMismatchError(ValueError):
@@ -32,7 +32,7 @@ class ImagineConfig:
     name: str = "custom"
     """Preset name, for humans ("paper", "cpu" or anything else)."""
 
-    output: str = "points"
+    predicts: str = "points"
     """What the model generates: "points" (the imagined cloud P_ab: the Imagination Policy) or "pose" (the relative
     pose of P_b directly, by flow on SE(3): the RPDiff-style baseline, ms_imagine.policy.pose; needs place_frame
     "placement")."""
@@ -173,10 +173,10 @@ class ImagineConfig:
             bad("encoder_align", self.encoder_align, 'aligns the PCA frame: needs encoder_frame="pca"')
         if self.frame_flips and not (self.encoder_frame == "pca" and self.dense_frames):
             bad("frame_flips", self.frame_flips, 'flips the PCA frames: needs encoder_frame="pca" and dense_frames')
-        if self.output not in _OUTPUTS:
-            bad("output", self.output, f"must be one of {_OUTPUTS}")
-        if self.output == "pose" and self.place_frame != "placement":
-            bad("output", self.output, 'the pose model predicts P_b relative to the held placement: needs '
+        if self.predicts not in _PREDICTS:
+            bad("predicts", self.predicts, f"must be one of {_PREDICTS}")
+        if self.predicts == "pose" and self.place_frame != "placement":
+            bad("predicts", self.predicts, 'the pose model predicts P_b relative to the held placement: needs '
                 'place_frame="placement"')
         if self.place_frame not in _PLACE_FRAMES:
             bad("place_frame", self.place_frame, f"must be one of {_PLACE_FRAMES}")

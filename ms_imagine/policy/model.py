@@ -128,8 +128,8 @@ class ImaginationModel(nn.Module):
 
 
 def make_model(cfg: ImagineConfig, kind: str) -> nn.Module:
-    """The model a config describes: an ImaginationModel (output "points") or the pose baseline (output "pose")."""
-    if cfg.output == "pose":
+    """The model a config describes: an ImaginationModel (predicts "points") or the pose baseline (predicts "pose")."""
+    if cfg.predicts == "pose":
         from .pose import PoseModel
 
         return PoseModel(cfg, kind)

@@ -67,7 +67,7 @@ class Args:
     """torch CPU threads (default: torch's choice)."""
     clip_path: str | None = None
     """Use the CLIP ViT-B/32 text encoder from this local path instead of the built-in hashed one."""
-    output: Literal["points", "pose"] | None = None
+    predicts: Literal["points", "pose"] | None = None
     """Override what the model generates: "points" (the Imagination Policy) or "pose" (the direct relative-pose
     baseline, RPDiff-style: loaded by `ms-imagine eval --policy pose`)."""
     encoder_frame: Literal["none", "pca"] | None = None
@@ -162,8 +162,8 @@ def main(args: Args) -> dict:
         overrides["num_points"] = args.num_points
     if args.clip_path is not None:
         overrides.update(language="clip", clip_path=args.clip_path)
-    if args.output is not None:
-        overrides["output"] = args.output
+    if args.predicts is not None:
+        overrides["predicts"] = args.predicts
     if args.encoder_frame is not None:
         overrides["encoder_frame"] = args.encoder_frame
         if args.encoder_frame == "none":  # raw xyz: no PCA frames to compute or to express the place target in
