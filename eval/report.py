@@ -101,8 +101,10 @@ def main(args: Args) -> int:
     every = [t for _, d in loaded for t in (d["tasks"] if "tasks" in d else [d])]
     if args.merge:
         from ms_imagine.eval.paper import task_group
-        from ms_imagine.tasks.registry import TASK_GROUPS
+        from ms_imagine.tasks.registry import TASK_GROUPS, task_ids
 
+        order = {e: i for i, e in enumerate(task_ids())}  # the paper's table order
+        every = sorted(every, key=lambda t: order.get(t["env_id"], len(order)))
         policies = sorted({str(t.get("policy")) for t in every})
         if len(policies) > 1:
             raise UsageError(f"--merge: the files hold several policies ({', '.join(policies)}); merge one at a time")

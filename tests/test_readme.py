@@ -21,7 +21,7 @@ def readme_flow() -> str:
 def test_readme_flow_runs_as_written(tmp_path):
     block = readme_flow()
     first, rest = block.split("\n", 1)
-    assert first.startswith("N=10 STEPS=3000 EPISODES=25"), first
+    assert first.startswith("N=10 STEPS=12000 EPISODES=25"), first
     script = "set -euo pipefail\n" + SIZES + "\n" + rest
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}", "CI": "true"}
     out = subprocess.run(["bash", "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=900, env=env)
