@@ -24,9 +24,20 @@ from .encoders import PointEncoder
 from .generator import make_generator
 from .language import LanguageEncoder
 
-__all__ = ["ImaginationModel", "KINDS", "make_model"]
+__all__ = ["ImaginationModel", "KINDS", "make_model", "encoder_frames"]
 
 KINDS = ("pick", "place")
+
+
+def encoder_frames(model: nn.Module, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str], frames):
+    """The frames each of a model's encoders takes (None: the encoder computes its own, or has none), after checking
+    that the batch sizes agree.  frames: (frame_a, frame_b) from preprocessing, or None."""
+    if pa.shape[0] != pb.shape[0] or len(texts) != pa.shape[0]:
+        raise ValueError(f"batch sizes differ: pa {pa.shape[0]}, pb {pb.shape[0]}, texts {len(texts)}")
+    if frames is None or model.cfg.encoder_frame != "pca":
+        return None, None
+    fa, fb = frames
+    return (fa if model.phi_a.frame == "pca" else None), fb
 
 
 class ImaginationModel(nn.Module):
@@ -52,13 +63,7 @@ class ImaginationModel(nn.Module):
         frames: (frame_a, frame_b), each (B, 3, 3), the clouds' PCA frames from preprocessing (the config's
         dense_frames, with pca encoders: the Policy and the Dataset pass them); None: each encoder takes the frame of
         the points it is given.  Ignored by encoders without a PCA frame."""
-        if pa.shape[0] != pb.shape[0] or len(texts) != pa.shape[0]:
-            raise ValueError(f"batch sizes differ: pa {pa.shape[0]}, pb {pb.shape[0]}, texts {len(texts)}")
-        fa = fb = None
-        if frames is not None and self.cfg.encoder_frame == "pca":
-            fa, fb = frames
-            if self.phi_a.frame != "pca":
-                fa = None
+        fa, fb = encoder_frames(self, pa, pb, texts, frames)
         feats = torch.cat([self.phi_a(pa, fa), self.phi_b(pb, fb)], dim=1)
         lang = self.language(list(texts))
         return self.generator.prepare(feats, lang, pa.shape[1])

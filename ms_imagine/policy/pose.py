@@ -29,6 +29,7 @@ from .config import ImagineConfig
 from .encoders import COORD_SCALE, PointEncoder
 from .generator import TimeEmbedding
 from .language import LanguageEncoder
+from .model import encoder_frames
 
 __all__ = ["PoseModel"]
 
@@ -71,13 +72,7 @@ class PoseModel(nn.Module):
         """pa (B, n_a, 6), pb (B, n_b, 6) centred clouds -> the per-generation context (features, language, the held
         P_a).  frames: as in ImaginationModel.condition; a_hold: P_a's held positions (default: its canonical
         coordinates, the place target frame)."""
-        if pa.shape[0] != pb.shape[0] or len(texts) != pa.shape[0]:
-            raise ValueError(f"batch sizes differ: pa {pa.shape[0]}, pb {pb.shape[0]}, texts {len(texts)}")
-        fa = fb = None
-        if frames is not None and self.cfg.encoder_frame == "pca":
-            fa, fb = frames
-            if self.phi_a.frame != "pca":
-                fa = None
+        fa, fb = encoder_frames(self, pa, pb, texts, frames)
         if a_hold is None:
             if self.kind == "pick":
                 raise ValueError("the pick model needs a_hold (the canonical gripper points)")
