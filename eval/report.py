@@ -99,15 +99,16 @@ def main(args: Args) -> int:
         output_file("--chart", args.chart)
     loaded = [(str(p), _read(p)) for p in paths]
     every = [t for _, d in loaded for t in (d["tasks"] if "tasks" in d else [d])]
+    policies = sorted({str(t.get("policy")) for t in every})
+    if (args.merge or args.chart is not None) and len(policies) > 1:
+        flag = "--merge" if args.merge else "--chart"
+        raise UsageError(f"{flag}: the files hold several policies ({', '.join(policies)}); one at a time")
     if args.merge:
         from ms_imagine.eval.paper import task_group
         from ms_imagine.tasks.registry import TASK_GROUPS, task_ids
 
         order = {e: i for i, e in enumerate(task_ids())}  # the paper's table order
         every = sorted(every, key=lambda t: order.get(t["env_id"], len(order)))
-        policies = sorted({str(t.get("policy")) for t in every})
-        if len(policies) > 1:
-            raise UsageError(f"--merge: the files hold several policies ({', '.join(policies)}); merge one at a time")
         groups = {g: [t for t in every if task_group(t["env_id"]) == g] for g in (*TASK_GROUPS, "other")}
         loaded = [(f"{g} ({len(ts)} tasks)", dict(policy=policies[0], tasks=ts)) for g, ts in groups.items() if ts]
     for title, data in loaded:
@@ -116,7 +117,7 @@ def main(args: Args) -> int:
     if args.chart is not None:
         from ms_imagine.eval.plots import success_bar_chart
 
-        print(f"wrote {success_bar_chart(every, str(every[0].get('policy')), Path(args.chart), args.demos)}")
+        print(f"wrote {success_bar_chart(every, policies[0], Path(args.chart), args.demos)}")
     return 0
 
 

@@ -29,7 +29,7 @@ from .config import ImagineConfig
 from .encoders import COORD_SCALE, PointEncoder
 from .generator import TimeEmbedding
 from .language import LanguageEncoder
-from .model import encoder_frames
+from .model import KINDS, encoder_frames
 
 __all__ = ["PoseModel"]
 
@@ -48,8 +48,8 @@ class PoseModel(nn.Module):
 
     def __init__(self, cfg: ImagineConfig, kind: str) -> None:
         super().__init__()
-        if kind not in ("pick", "place"):
-            raise ValueError(f"kind={kind!r}: must be 'pick' or 'place'")
+        if kind not in KINDS:
+            raise ValueError(f"kind={kind!r}: must be one of {KINDS}")
         if kind == "place" and cfg.place_frame != "placement":
             raise ValueError('the pose model predicts P_b relative to the held placement: needs place_frame '
                              '"placement"')
