@@ -130,9 +130,7 @@ def main(args: Args) -> int:
     tcp_in_gripper = getattr(policy, "tcp_in_gripper", None)
     tcp_in_gripper = np.eye(4) if tcp_in_gripper is None else np.asarray(tcp_in_gripper, dtype=np.float64)
     rows, t0 = [], time.time()
-    has = {"pick": getattr(policy, "pick_model", True) is not None,  # (the match policy has every kind)
-           "place": getattr(policy, "place_model", True) is not None}
-    samples = [s for s in samples if has["pick" if s.kind == "pick" else "place"]]
+    samples = [s for s in samples if ("pick" if s.kind == "pick" else "place") in policy.kinds]
     if not samples:
         raise UsageError(f"--data {args.data}: no key-frames of the kinds this checkpoint has models for")
     for s in samples[: args.limit]:

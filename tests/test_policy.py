@@ -659,3 +659,22 @@ def test_resume_keeps_the_original_schedule(tmp_path, toy_pick):
     cfg = get_config("cpu")
     assert rows[1]["lr"] == pytest.approx(lr_at(cfg, 19, 10, cfg.lr))
     assert all(row["step_s"] > 0 and np.isfinite(row["loss"]) for row in rows)
+
+
+@pytest.mark.parametrize("predicts, autocast", [("points", "none"), ("pose", "bf16")])
+def test_step_time_profiles_a_training_step(toy_place, predicts, autocast):
+    """The step profiler behind BENCHMARKS' cost table runs both model kinds, fp32 and bf16 autocast, and gives the
+    operator table."""
+    from ms_imagine.policy.bench import step_time
+
+    r = step_time(tiny(predicts=predicts), "place", toy_place, steps=2, warmup=1, autocast=autocast, profile_rows=5)
+    assert r["predicts"] == predicts and r["autocast"] == autocast
+    assert r["step_s"]["min"] > 0 and r["data_s"]["min"] > 0
+    assert "aten::" in r["profile"] and "Self CPU" in r["profile"]
+
+
+def test_policy_kinds_name_the_models_it_holds(trained_toy):
+    """eval-poses scores the key-frames of the kinds a checkpoint folder has models for (Policy.kinds)."""
+    assert trained_toy.kinds == ("pick", "place")
+    assert Policy(place=trained_toy.place_model).kinds == ("place",)
+    assert Policy(pick=trained_toy.pick_model, gripper=trained_toy.gripper).kinds == ("pick",)

@@ -23,11 +23,10 @@ import tyro
 from ms_imagine.dataset import ImagineDataset, Sample, make_toy_set, read_training_set
 from ms_imagine.geometry import rotation_angle_deg, transform_points
 
-from .config import get_config
 from .model import make_model
 from .policy import Policy
 from .train import Args as TrainArgs
-from .train import collate
+from .train import collate, config_or_usage_error, parse_set
 from .train import main as train_main
 
 __all__ = ["pose_errors", "eval_pick", "eval_place", "step_time", "summarise"]
@@ -73,24 +72,33 @@ def eval_place(policy: Policy, samples: Sequence[Sample], steps: int | None = No
             "n": len(samples)}
 
 
-def step_time(config: str, kind: str, data: Path, steps: int = 20, warmup: int = 5, batch_size: int | None = None,
-              device: str = "cpu") -> dict:
-    """Mean wall time of one optimisation step (data loading excluded and measured separately)."""
-    cfg = get_config(config, **({"batch_size": batch_size} if batch_size else {}))
+def step_time(cfg, kind: str, data: Path | Sequence[Path], steps: int = 20, warmup: int = 5, device: str = "cpu",
+              autocast: str = "none", profile_rows: int = 0) -> dict:
+    """Wall time of one optimisation step of a ``kind`` model with config ``cfg`` on the training set(s) ``data``
+    (data loading excluded and measured separately).  autocast "bf16": forward and loss under CPU bfloat16 autocast.
+    profile_rows > 0: also the torch.profiler table of the timed steps (operators by self CPU time), as text."""
+    from contextlib import nullcontext
+
     ds = ImagineDataset(data, kind, cfg.num_points, cfg.voxel_size,
                         rotate_a=not (kind == "pick" and cfg.pick_gripper_canonical), place_frame=cfg.place_frame,
-                                 frame_flips=cfg.frame_flips)
+                        frame_flips=cfg.frame_flips)
     model = make_model(cfg, kind).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
+    cast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if autocast == "bf16" else nullcontext
     t_step, t_data = [], []
+    prof = None
     for i in range(warmup + steps):
+        if i == warmup and profile_rows > 0:
+            prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+            prof.__enter__()
         t0 = time.perf_counter()
         b = collate([ds[(i * cfg.batch_size + j) % len(ds)] for j in range(cfg.batch_size)])
         t1 = time.perf_counter()
-        loss = model(b["pa"].to(device), b["pb"].to(device), b["target"].to(device), b["text"],
-                     frames=(b["frame_a"].to(device), b["frame_b"].to(device)) if cfg.dense_frames else None)
+        with cast():
+            loss = model(b["pa"].to(device), b["pb"].to(device), b["target"].to(device), b["text"],
+                         frames=(b["frame_a"].to(device), b["frame_b"].to(device)) if cfg.dense_frames else None)
         opt.zero_grad()
-        loss.backward()
+        loss.float().backward()
         opt.step()
         if device != "cpu":
             torch.cuda.synchronize()
@@ -98,9 +106,14 @@ def step_time(config: str, kind: str, data: Path, steps: int = 20, warmup: int =
         if i >= warmup:
             t_data.append(t1 - t0)
             t_step.append(t2 - t1)
-    return {"config": config, "kind": kind, "batch_size": cfg.batch_size, "num_points": cfg.num_points,
-            "params": sum(p.numel() for p in model.parameters()), "step_s": summarise(t_step),
-            "data_s": summarise(t_data), "threads": torch.get_num_threads(), "device": device}
+    out = {"config": cfg.name, "kind": kind, "predicts": cfg.predicts, "batch_size": cfg.batch_size,
+           "num_points": cfg.num_points, "params": sum(p.numel() for p in model.parameters()),
+           "step_s": summarise(t_step), "data_s": summarise(t_data), "threads": torch.get_num_threads(),
+           "device": device, "autocast": autocast}
+    if prof is not None:
+        prof.__exit__(None, None, None)
+        out["profile"] = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=profile_rows)
+    return out
 
 
 @dataclass
@@ -142,6 +155,14 @@ class Args:
     """Batch size for step-time (default: the config's)."""
     timing_steps: int = 20
     """Timed optimisation steps (step-time; after 5 warm-up steps, or 1 when --timing-steps < 5)."""
+    data: Path | None = None
+    """step-time: a training set (`ms-imagine demos convert`) to time on (default: a small synthetic toy set)."""
+    predicts: Literal["points", "pose"] | None = None
+    """step-time: time the direct relative-pose model instead of the imagination model ("pose")."""
+    autocast: Literal["none", "bf16"] = "none"
+    """step-time: run the forward pass under CPU bfloat16 autocast."""
+    profile: int = 0
+    """step-time: print torch.profiler's table of the timed steps, this many operators (by self CPU time)."""
     json_out: Path | None = None
     """Write the results here as JSON."""
 
@@ -179,15 +200,23 @@ def main(args: Args) -> dict:
         torch.set_num_threads(args.threads)
     result: dict = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}
     if args.mode == "step-time":
+        overrides = parse_set(args.set)
+        if args.batch_size:
+            overrides["batch_size"] = args.batch_size
+        if args.predicts:
+            overrides["predicts"] = args.predicts
+        cfg = config_or_usage_error(args.config, overrides)
         with tempfile.TemporaryDirectory() as d:
             kinds = ("pick",) if args.kind == "pick" else ("preplace", "place")
-            data = make_toy_set(Path(d) / "toy.h5", samples_per_task=2, kinds=kinds)
-            r = step_time(args.config, args.kind, data, steps=args.timing_steps,
-                          warmup=5 if args.timing_steps >= 5 else 1, batch_size=args.batch_size, device=args.device)
-        print(f"{args.config} {args.kind}: {r['params'] / 1e6:.2f} M params, batch {r['batch_size']} x "
-              f"{r['num_points']} points per cloud: step {r['step_s']['mean'] * 1000:.0f} ms (median "
-              f"{r['step_s']['median'] * 1000:.0f}), data {r['data_s']['mean'] * 1000:.0f} ms, "
-              f"{r['threads']} threads, {r['device']}")
+            data = args.data or make_toy_set(Path(d) / "toy.h5", samples_per_task=2, kinds=kinds)
+            r = step_time(cfg, args.kind, data, steps=args.timing_steps, warmup=5 if args.timing_steps >= 5 else 1,
+                          device=args.device, autocast=args.autocast, profile_rows=args.profile)
+        if "profile" in r:
+            print(r["profile"])
+        print(f"{args.config} {args.kind} ({r['predicts']}): {r['params'] / 1e6:.2f} M params, batch "
+              f"{r['batch_size']} x {r['num_points']} points per cloud: step {r['step_s']['mean'] * 1000:.0f} ms "
+              f"(median {r['step_s']['median'] * 1000:.0f}), data {r['data_s']['mean'] * 1000:.0f} ms, "
+              f"{r['threads']} threads, {r['device']}, autocast {r['autocast']}")
         result["step_time"] = r
     elif args.mode == "toy":
         kinds = ("pick",) if args.kind == "pick" else ("preplace", "place")

@@ -52,6 +52,8 @@ def _transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
 class MatchPolicy:
     """Key-frames by registration to stored demos (see the module docstring); no training, no model."""
 
+    kinds = ("pick", "place")  # every kind: the demos hold both
+
     def __init__(self, samples: list[Sample], *, tcp_in_gripper: np.ndarray | None = None, voxel: float = 0.004,
                  inlier_dist: float = 0.005, info: dict | None = None) -> None:
         if not samples:

@@ -107,6 +107,11 @@ class Policy:
         self.info = info or {}
         self.generator = torch.Generator().manual_seed(seed)
 
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The key-frame kinds this policy has a model for ("pick", "place")."""
+        return tuple(k for k, m in (("pick", self.pick_model), ("place", self.place_model)) if m is not None)
+
     # --- construction --------------------------------------------------------------------------------------------
     @classmethod
     def from_checkpoints(cls, pick: str | os.PathLike | None = None, place: str | os.PathLike | None = None, *,

@@ -20,13 +20,14 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Annotated, Literal
 
 import tyro
 
 from ms_imagine.usage import UsageError, at_least, input_file, output_dir
 
-__all__ = ["Args", "main", "lr_at", "collate"]
+__all__ = ["Args", "collate", "config_or_usage_error", "lr_at", "main", "parse_set"]
 
 
 @dataclass
@@ -104,6 +105,36 @@ def collate(items: list[dict]) -> dict:
     return out
 
 
+def parse_set(items: Sequence[str]) -> dict:
+    """`--set KEY=VALUE ...` -> config overrides (VALUE read as JSON, else as a bare string); a KEY that is no config
+    field is a usage error."""
+    from .config import ImagineConfig
+
+    overrides = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value  # a bare string
+    unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(ImagineConfig)})
+    if unknown:
+        raise UsageError(f"--set: unknown config fields {unknown}")
+    return overrides
+
+
+def config_or_usage_error(name: str, overrides: dict):
+    """The preset ``name`` with ``overrides``; an invalid value is a usage error (one line)."""
+    from .config import get_config
+
+    try:
+        return get_config(name, **overrides)
+    except (ValueError, TypeError) as e:
+        raise UsageError(f"--set / --config: {e}") from None
+
+
 def _dist_env() -> tuple[int, int, int] | None:
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
         return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ.get("LOCAL_RANK", 0))
@@ -134,7 +165,7 @@ def main(args: Args) -> dict:
     from ms_imagine.dataset import ImagineDataset, TrainingSetError
 
     from .checkpoint import CheckpointError, check_config, load_checkpoint, save_checkpoint
-    from .config import ConfigMismatchError, ImagineConfig, get_config
+    from .config import ConfigMismatchError, ImagineConfig
     from .model import make_model
     from .policy import auto_device
 
@@ -168,21 +199,8 @@ def main(args: Args) -> dict:
         overrides["encoder_frame"] = args.encoder_frame
         if args.encoder_frame == "none":  # raw xyz: no PCA frames to compute or to express the place target in
             overrides.update(dense_frames=False, place_frame="world")
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            overrides[key] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key] = value  # a bare string
-    unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(ImagineConfig)})
-    if unknown:
-        raise UsageError(f"--set: unknown config fields {unknown}")
-    try:
-        cfg = get_config(args.config, **overrides)
-    except (ValueError, TypeError) as e:
-        raise UsageError(f"--set / --config: {e}") from None
+    overrides.update(parse_set(args.set))
+    cfg = config_or_usage_error(args.config, overrides)
 
     out = Path(args.out)
     ckpt_path, model_path = out / "checkpoint.pt", out / "model.pt"
