@@ -40,7 +40,7 @@ class Args:
     relative-pose baseline of --checkpoint"""
     checkpoint: Optional[str] = None
     """--policy imagine / pose: folder with pick.pt and / or place.pt, or the training folders pick/ and place/
-    (imagine's default: the shipped checkpoints); only the key-frames of the models it holds are scored"""
+    (default: the shipped models of the data's tasks); only the key-frames of the models it holds are scored"""
     demos: Optional[str] = None
     """--policy match: the training set whose demos it registers to"""
     flow_steps: Optional[int] = None
@@ -75,18 +75,20 @@ def pose_errors(T_pred: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> d
                 chamfer_mm=1000 * _chamfer(moved_p, moved_t))
 
 
-def _policy(args: Args):
+def _policy(args: Args, env_ids: list[str]):
     if args.policy == "match":
         if args.demos is None:
             raise UsageError("--policy match needs --demos (the training set it registers to)")
         from ms_imagine.policy.match import MatchPolicy
 
         return MatchPolicy.from_training_set(input_file("--demos", args.demos))
-    from ms_imagine.eval.run import load_policy
+    from ms_imagine.eval.run import load_policy, model_folders
 
-    if args.policy == "pose" and args.checkpoint is None:
-        raise UsageError("--policy pose needs --checkpoint (the models of `ms-imagine train --predicts pose`)")
-    return load_policy(args.checkpoint, args.seed, args.flow_steps, args.refine, args.policy, required=False)
+    folders = set(model_folders(args.checkpoint, env_ids, args.policy).values())
+    if len(folders) > 1:
+        raise UsageError(f"--checkpoint: the tasks of --data {args.data} have different shipped models "
+                         f"({', '.join(sorted(folders))}); pass --checkpoint, or data of one model's tasks")
+    return load_policy(folders.pop(), args.seed, args.flow_steps, args.refine, args.policy, required=False)
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -126,7 +128,7 @@ def main(args: Args) -> int:
         samples, _ = read_training_set(input_file("--data", args.data))
     except TrainingSetError as e:
         raise UsageError(f"--data: {e}") from None
-    policy = _policy(args)
+    policy = _policy(args, sorted({s.env_id for s in samples}))
     tcp_in_gripper = getattr(policy, "tcp_in_gripper", None)
     tcp_in_gripper = np.eye(4) if tcp_in_gripper is None else np.asarray(tcp_in_gripper, dtype=np.float64)
     rows, t0 = [], time.time()

@@ -49,7 +49,8 @@ class Args:
     """--policy match: the training set (`ms-imagine demos convert`) whose demos it registers to"""
     checkpoint: Optional[str] = None
     """folder holding the pick and place checkpoints (pick.pt / place.pt, or training folders pick/ and place/);
-    --policy imagine's default: the shipped ms_imagine/checkpoints; --policy pose needs one"""
+    default: each task's shipped models (its MODELS folder of ms_imagine/checkpoints; the pose baseline's is
+    MODELS_pose)"""
     num_episodes: Annotated[int, tyro.conf.arg(aliases=["-n"])] = 10
     """episodes per run"""
     seed: int = TEST_SEED
@@ -86,11 +87,10 @@ class Args:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def checkpoint_paths(checkpoint: Optional[str], kinds=("pick", "place"), default: Path = CHECKPOINT_DIR,
-                     required: bool = True) -> dict[str, Path]:
-    """{kind: its checkpoint} in a folder (default: `default`): KIND.pt or a KIND/ training folder.  A kind that is
-    missing is a FileNotFoundError, unless not `required` (then it is left out)."""
-    root = Path(checkpoint) if checkpoint else default
+def checkpoint_paths(checkpoint: str | Path, kinds=("pick", "place"), required: bool = True) -> dict[str, Path]:
+    """{kind: its checkpoint} in a folder: KIND.pt or a KIND/ training folder.  A kind that is missing is a
+    FileNotFoundError, unless not `required` (then it is left out)."""
+    root = Path(checkpoint)
     found = {}
     for kind in kinds:
         for cand in (root / f"{kind}.pt", root / kind):
@@ -109,7 +109,36 @@ def checkpoint_paths(checkpoint: Optional[str], kinds=("pick", "place"), default
 POLICY_PREDICTS = {"imagine": "points", "pose": "pose"}  # --policy -> the models' ImagineConfig.predicts
 
 
-def load_policy(checkpoint: Optional[str], seed: int, steps: Optional[int], refine: str = "none",
+def shipped_models(env_id: str, policy: str = "imagine") -> Optional[Path]:
+    """The folder of a task's shipped models for --policy imagine or pose (ms_imagine/checkpoints/MODELS, or
+    MODELS_pose, the task's MODELS attribute); None where none is shipped."""
+    from ms_imagine.tasks.registry import task_class
+
+    try:
+        name = task_class(env_id).MODELS
+    except KeyError:  # a task this package does not have
+        return None
+    if name is None:
+        return None
+    folder = CHECKPOINT_DIR / (name if policy == "imagine" else f"{name}_pose")
+    return folder if folder.is_dir() else None
+
+
+def model_folders(checkpoint: Optional[str], env_ids: list[str], policy: str) -> dict[str, str]:
+    """{env id: the model folder it is evaluated with}: --checkpoint for every task, else each task's shipped
+    models; a task with none is a UsageError (before any work)."""
+    if checkpoint is not None:
+        return {e: checkpoint for e in env_ids}
+    found = {e: shipped_models(e, policy) for e in env_ids}
+    missing = [e for e, f in found.items() if f is None]
+    if missing:
+        raise UsageError(f"--checkpoint: no shipped --policy {policy} models for {', '.join(missing)}; pass "
+                         f"--checkpoint DIR (the pick and place models of `ms-imagine train"
+                         f"{' --predicts pose' if policy == 'pose' else ''}`)")
+    return {e: str(f) for e, f in found.items()}
+
+
+def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine: str = "none",
                 policy: str = "imagine", required: bool = True):
     """The pick + place Policy of a checkpoint folder (not `required`: whichever of the two it holds); an unreadable
     or mismatched checkpoint, or models of another --policy, is a UsageError."""
@@ -341,17 +370,15 @@ def main(args: Args) -> int:
                                  ("--refine", args.refine != "none", ("imagine", "pose"))):
         if given and args.policy not in allowed:
             raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
-    if args.policy == "pose" and args.checkpoint is None:
-        raise UsageError("--policy pose needs --checkpoint (a folder with the pick and place models of "
-                         "`ms-imagine train --predicts pose`)")
     env_ids = resolve_env_ids(args.env_id)
+    folders = model_folders(args.checkpoint, env_ids, args.policy) if args.policy in ("imagine", "pose") else {}
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:
         output_file("--json", args.json)
     for flag, folder in (("--video-dir", args.video_dir), ("--image-dir", args.image_dir)):
         if folder is not None:
             output_dir(flag, folder)
-    policies = []
+    policies: dict[str, list] = {}  # env id -> one policy per run
     if args.policy == "match":
         if args.data is None:
             raise UsageError("--policy match needs --data (a training set from `ms-imagine demos convert`)")
@@ -359,15 +386,16 @@ def main(args: Args) -> int:
         from ms_imagine.policy.match import MatchPolicy
 
         try:
-            policies = [MatchPolicy.from_training_set(input_file("--data", args.data))] * args.runs
+            match = [MatchPolicy.from_training_set(input_file("--data", args.data))] * args.runs
         except TrainingSetError as e:
             raise UsageError(f"--data: {e}") from None
-    if args.policy in ("imagine", "pose"):
-        policies = [load_policy(args.checkpoint, args.policy_seed + r, args.flow_steps, args.refine, args.policy)
-                    for r in range(args.runs)]
+        policies = {e: match for e in env_ids}
+    loaded = {folder: [load_policy(folder, args.policy_seed + r, args.flow_steps, args.refine, args.policy)
+                       for r in range(args.runs)] for folder in dict.fromkeys(folders.values())}
+    policies.update({e: loaded[folder] for e, folder in folders.items()})
     results = []
     for env_id in env_ids:
-        res = evaluate_task(args, env_id, policies)
+        res = evaluate_task(args, env_id, policies.get(env_id, []))
         results.append(res)
         stages = "".join(f"  {k}: {v:.4f}" for k, v in res.get("stages", {}).items())  # multi-stage tasks
         print(f"{env_id}: success_once: {res['success_once']:.4f} +- {res['std_err']:.4f}  "

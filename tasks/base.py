@@ -35,8 +35,8 @@ Articulated tasks (e.g. OpenMicrowave-v1, role "b" a link): ``set_moved_pose(pos
 key-frame along the screw (twist) from the grasp, which for a hinged link is the hinge arc; ``KEYFRAMES`` may leave
 out preplace.
 
-Every task declares its metadata (``GROUP``, ``SHORT_NAME``, ``PAPER_ORDER``, ``PAPER``) and its execution options
-(``EXEC_CONFIG``, an ms_imagine.execution.config.ExecConfig) as class attributes.
+Every task declares its metadata (``GROUP``, ``SHORT_NAME``, ``PAPER_ORDER``, ``PAPER``, ``MODELS``) and its
+execution options (``EXEC_CONFIG``, an ms_imagine.execution.config.ExecConfig) as class attributes.
 """
 
 from __future__ import annotations
@@ -192,6 +192,9 @@ class ImagineTaskEnv(BaseEnv):
     """position in the paper's tables"""
     PAPER: dict = {}
     """the paper's success rates (%): {"imagine": {demos: %}, "expert": %, "stages": {metric: %}}"""
+    MODELS: str | None = None
+    """the folder of ms_imagine/checkpoints with this task's shipped pick.pt / place.pt (its multi-task model; the
+    direct-pose baseline's in MODELS + "_pose"); None: none shipped yet"""
     EXEC_CONFIG: ExecConfig = ExecConfig()
     """how the key-frames are executed (ms_imagine.execution), for the expert and every agent alike"""
 

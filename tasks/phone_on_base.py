@@ -66,6 +66,7 @@ class PhoneOnBaseEnv(ImagineTaskEnv):
 
     GROUP = "rlbench"
     SHORT_NAME = "phone-on-base"
+    MODELS = "rlbench"
     PAPER_ORDER = 0
     PAPER = {"imagine": {1: 4.00, 5: 78.67, 10: 90.67}, "rpdiff": {10: 62.67}, "expert": 98.67}
 

@@ -311,6 +311,7 @@ class PickPartEnv(ImagineTaskEnv):
 
     GROUP = "ablation"
     SHORT_NAME = "pick-part"
+    MODELS = "pickpart"
     PAPER_ORDER = 6
     PAPER = {}
     # a 10 cm lift is the success threshold; a grasp the wrist cannot reach is tried as its 180-degree twin

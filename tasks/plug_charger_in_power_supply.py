@@ -101,6 +101,7 @@ class PlugChargerInPowerSupplyEnv(ImagineTaskEnv):
 
     GROUP = "rlbench"
     SHORT_NAME = "plug-charger"
+    MODELS = "rlbench"
     PAPER_ORDER = 4
     PAPER = {"imagine": {1: 0.0, 5: 24.00, 10: 26.67}, "rpdiff": {10: 0.0}, "expert": 72.0}
     # an insertion into a socket: straight-line execution, the attached box grown 1 cm, the place line at half speed

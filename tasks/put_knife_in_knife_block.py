@@ -122,6 +122,7 @@ class PutKnifeInKnifeBlockEnv(ImagineTaskEnv):
 
     GROUP = "rlbench"
     SHORT_NAME = "insert-knife"
+    MODELS = "rlbench"
     PAPER_ORDER = 5
     PAPER = {"imagine": {1: 0.0, 5: 38.67, 10: 42.67}, "rpdiff": {10: 2.67}, "expert": 90.6}
     # an insertion into a slot: straight-line execution, the attached box grown 1 cm for the arm's lag at the end of

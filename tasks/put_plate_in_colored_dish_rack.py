@@ -149,6 +149,7 @@ class PutPlateInColoredDishRackEnv(ImagineTaskEnv):
 
     GROUP = "rlbench"
     SHORT_NAME = "put-plate"
+    MODELS = "rlbench"
     PAPER_ORDER = 2
     PAPER = {"imagine": {1: 1.33, 5: 0.0, 10: 34.67}, "rpdiff": {10: 5.33}, "expert": 74.6}
     # RLBench's lift; the held plate is carried over the rack (ExecConfig.carry_height), with 8 mm of obstacle

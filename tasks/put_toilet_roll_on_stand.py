@@ -108,6 +108,7 @@ class PutToiletRollOnStandEnv(ImagineTaskEnv):
 
     GROUP = "rlbench"
     SHORT_NAME = "put-roll"
+    MODELS = "rlbench"
     PAPER_ORDER = 3
     PAPER = {"imagine": {1: 2.78, 5: 1.39, 10: 23.61}, "rpdiff": {10: 0.0}, "expert": 56.0}
     # RLBench's lift; the held roll is carried over the stand, with 8 mm of obstacle clearance (as put-plate)

@@ -77,6 +77,7 @@ class StackWineEnv(ImagineTaskEnv):
 
     GROUP = "rlbench"
     SHORT_NAME = "stack-wine"
+    MODELS = "rlbench"
     PAPER_ORDER = 1
     PAPER = {"imagine": {1: 2.67, 5: 97.33, 10: 97.33}, "rpdiff": {10: 32.0}, "expert": 100.0}
 

@@ -73,9 +73,12 @@ def test_eval_flags_of_another_policy_are_refused():
     assert_usage_error(run("eval", "--policy", "expert", "--data", "x.h5"), "--data", "--policy match")
     assert_usage_error(run("eval", "--policy", "match", "--checkpoint", "ck"), "--checkpoint",
                        "--policy imagine / pose")
-    assert_usage_error(run("eval", "--policy", "pose"), "--policy pose needs --checkpoint")
-    # the shipped checkpoints are imagination models: not a pose baseline
-    shipped = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints"
+    # a task without shipped models needs --checkpoint (MugTree-v1 declares no MODELS)
+    assert_usage_error(run("eval", "-e", "MugTree-v1", "--policy", "pose"), "--checkpoint",
+                       "no shipped --policy pose models for MugTree-v1")
+    assert_usage_error(run("eval", "-e", "all"), "--checkpoint", "MugTree-v1")
+    # the shipped RLBench models are imagination models: not a pose baseline
+    shipped = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints" / "rlbench"
     assert_usage_error(run("eval", "--policy", "pose", "--checkpoint", shipped, "-n", "1"),
                        "--policy pose needs 'pose'")
 
@@ -129,8 +132,8 @@ def test_pick_and_place_checkpoints_swapped(tmp_path):
 
     ck = tmp_path / "swapped"
     ck.mkdir()
-    (ck / "pick.pt").symlink_to(CHECKPOINT_DIR / "place.pt")
-    (ck / "place.pt").symlink_to(CHECKPOINT_DIR / "pick.pt")
+    (ck / "pick.pt").symlink_to(CHECKPOINT_DIR / "rlbench" / "place.pt")
+    (ck / "place.pt").symlink_to(CHECKPOINT_DIR / "rlbench" / "pick.pt")
     assert_usage_error(run("eval", "--checkpoint", ck), "--checkpoint", "place")
 
 
