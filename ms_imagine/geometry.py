@@ -310,7 +310,12 @@ def voxel_downsample(points: torch.Tensor, voxel_size: float = 0.004) -> torch.T
     if points.shape[0] == 0:
         return points
     cells = torch.floor(points[:, :3].double() / voxel_size).long()
-    _, inverse = torch.unique(cells, dim=0, return_inverse=True)
+    cells = cells - cells.min(0).values
+    ext = (cells.max(0).values + 1).tolist()
+    if ext[0] * ext[1] * ext[2] < 2**62:  # one int64 key per cell: a 1-D unique, ~20x faster than unique(dim=0)
+        _, inverse = torch.unique((cells[:, 0] * ext[1] + cells[:, 1]) * ext[2] + cells[:, 2], return_inverse=True)
+    else:
+        _, inverse = torch.unique(cells, dim=0, return_inverse=True)
     n = points.shape[0]
     first = torch.full((int(inverse.max()) + 1,), n, dtype=torch.long, device=points.device)
     first.scatter_reduce_(0, inverse, torch.arange(n, device=points.device), reduce="amin")

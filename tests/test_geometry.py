@@ -157,6 +157,15 @@ def test_voxel_downsample_one_point_per_cell(gen):
     assert torch.unique(torch.floor(pts[:, :3] / 0.01).long(), dim=0).shape[0] == out.shape[0]  # every cell kept
     # every kept row is an input row, colours included
     assert (out[:, None, :] == pts[None]).all(-1).any(1).all()
+    # the kept point of a cell is its first one in input order, and the input order is kept
+    rows = (out[:, None, :] == pts[None]).all(-1).float().argmax(1)
+    first = {}
+    for i, c in enumerate(map(tuple, torch.floor(pts[:, :3] / 0.01).long().tolist())):
+        first.setdefault(c, i)
+    assert rows.tolist() == sorted(first.values())
+    # cells too many for one int64 key (a huge extent at a tiny voxel) take the slower exact path
+    far = torch.tensor([[0.0, 0.0, 0.0], [1e6, 1e6, 1e6], [1e6, 1e6, 1e6], [-1e6, 0.0, 1e6]], dtype=torch.float64)
+    assert torch.equal(G.voxel_downsample(far, voxel_size=1e-6), far[[0, 1, 3]])
 
 
 def test_resample_and_center(gen):

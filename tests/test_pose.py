@@ -117,3 +117,17 @@ def test_pose_model_trains_loads_and_is_its_own_policy(tmp_path, toy):
     assert load_policy(str(tmp_path), 0, 3, policy="pose").place_model.kind == "place"
     with pytest.raises(UsageError, match="--policy imagine needs 'points' models"):
         load_policy(str(tmp_path), 0, 3, policy="imagine")
+
+
+def test_the_shipped_pose_models_are_the_rlbench_tasks_default():
+    """`ms-imagine eval --policy pose` on an RLBench task loads ms_imagine/checkpoints/rlbench_pose (the task's
+    MODELS + "_pose"), trained on the six tasks' demos; the imagination default is a different folder."""
+    from ms_imagine.eval.run import load_policy, shipped_models
+
+    folder = shipped_models("StackWine-v1", "pose")
+    assert folder is not None and folder.name == "rlbench_pose"
+    assert shipped_models("StackWine-v1", "imagine").name == "rlbench"
+    assert shipped_models("MugTree-v1", "pose") is None
+    policy = load_policy(folder, 0, None, policy="pose")
+    assert isinstance(policy.pick_model, PoseModel) and isinstance(policy.place_model, PoseModel)
+    assert "StackWine-v1" in policy.info["place"]["data_summary"]["env_ids"]
