@@ -26,8 +26,6 @@ and the same under place, with the per-run errors and the paper's first row.
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -44,7 +42,6 @@ if TYPE_CHECKING:
 
 ENV_ID = "PickPart-v1"
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; held-out episodes start here
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints" / "pickpart"
 KINDS = ("pick", "place")
 # The paper's first row (100 runs, random rotation + downsampling): (min, mean, max)
 PAPER = {
@@ -196,12 +193,12 @@ def file_observations(path: str, runs: int) -> Iterator[Observation]:
 
 
 def checkpoint_paths(root: Optional[str], kinds) -> dict[str, Path]:
-    from ms_imagine.eval.run import checkpoint_paths as in_folder
+    from ms_imagine.eval.run import checkpoint_paths as in_folder, shipped_models
 
-    folder = Path(root) if root else DEFAULT_CHECKPOINT
-    if not folder.is_dir():
+    folder = Path(root) if root else shipped_models(ENV_ID)  # PickPart-v1's MODELS
+    if folder is None or not folder.is_dir():
         raise FileNotFoundError(
-            f"no pick-part checkpoint folder {folder}; pass --checkpoint DIR holding pick.pt / place.pt or the "
+            f"no pick-part checkpoint folder {folder or f'(no shipped models of {ENV_ID})'}; pass --checkpoint DIR holding pick.pt / place.pt or the "
             "training folders pick/ and place/ (BENCHMARKS.md, pick-part, has the commands that train them)")
     try:
         return in_folder(str(folder), kinds)
@@ -309,14 +306,6 @@ def format_table(results: dict, header: str = "") -> str:
     return "\n".join(lines)
 
 
-def _write_json(path: str, payload: dict) -> None:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=2))
-    os.replace(tmp, p)
-
-
 def main(args: Args) -> int:
     import torch
 
@@ -381,7 +370,9 @@ def main(args: Args) -> int:
             "checkpoints": {k: str(v) for k, v in paths.items()},
             "seconds": wall,
         }
-        _write_json(args.json, payload)
+        from ms_imagine.eval.run import write_json
+
+        write_json(args.json, payload)
         print(f"wrote {args.json}")
     return 0
 

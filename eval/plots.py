@@ -60,29 +60,39 @@ def imagination_png(imaginations: list, path: Path, title: str = "", max_points:
     return out
 
 
-def success_bar_chart(results: list[dict], policy: str, path: Path, demos: int = 10) -> Path:
-    """Bars of success_once per task (with standard errors) and the paper's figure beside each."""
+def success_bar_chart(evaluations: list, path: Path) -> Path:
+    """Grouped bars of success_once per task (with standard errors), one colour per evaluation
+    (ms_imagine.eval.report.Evaluation), and the paper's figures beside them: the Imagination Policy with 10 demos,
+    and the key-frame expert where an expert evaluation is among them."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ms_imagine.eval.paper import paper_row, paper_success, short_name
+    from ms_imagine.eval.paper import paper_success, short_name
+    from ms_imagine.tasks.registry import task_ids
 
-    names = [short_name(r["env_id"]) for r in results]
-    ours = [100 * r["success_once"] for r in results]
-    err = [100 * r["std_err"] for r in results]
-    row = paper_row(policy)
-    paper = [paper_success(r["env_id"], row, demos) for r in results]
-    x = np.arange(len(results))
-    fig, ax = plt.subplots(figsize=(1.4 * len(results) + 2, 3.8))
-    ax.bar(x - 0.2, ours, 0.4, yerr=err, label=f"ms-imagine ({policy})", color="tab:orange")
-    ax.bar(x + 0.2, [p if p is not None else 0 for p in paper], 0.4,
-           label=f"paper, {row}" + ("" if row == "expert" else f" ({demos} demos)"), color="tab:gray")
-    ax.set_xticks(x, names, rotation=20, fontsize=8)
+    present = {t["env_id"] for e in evaluations for t in e.tasks}
+    envs = [e for e in task_ids() if e in present] + sorted(present - set(task_ids()))
+    def bars(e) -> list[tuple[float, float]]:
+        return [(100 * t["success_once"], 100 * t["std_err"]) if (t := e.task(x)) else (0.0, 0.0) for x in envs]
+
+    series = [(f"{e.name}: {e.policy}" + ("" if e.demos is None else f", {e.demos} demos"), bars(e))
+              for e in evaluations]
+    series.append(("paper, Imagination Policy (10 demos)", [(paper_success(x, "imagine", 10) or 0.0, 0.0) for x in envs]))
+    if any(e.policy == "expert" for e in evaluations):
+        series.append(("paper, key-frame expert", [(paper_success(x, "expert") or 0.0, 0.0) for x in envs]))
+    x = np.arange(len(envs))
+    width = 0.8 / len(series)
+    fig, ax = plt.subplots(figsize=(min(16.0, max(6.0, 0.2 * len(envs) * len(series) + 2)), 4.2))
+    for i, (label, vals) in enumerate(series):
+        paper = label.startswith("paper")
+        ax.bar(x - 0.4 + (i + 0.5) * width, [v for v, _ in vals], width, yerr=None if paper else [e for _, e in vals],
+               label=label, color="0.55" if label.endswith("(10 demos)") and paper else ("0.8" if paper else None))
+    ax.set_xticks(x, [short_name(e) for e in envs], rotation=25, fontsize=8, ha="right")
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, ncol=4, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     fig.tight_layout()
     out = _save(fig, path)
     plt.close(fig)

@@ -1,20 +1,37 @@
-"""`ms-imagine report`: evaluation JSONs (`ms-imagine eval --json`) -> markdown tables, the paper's figures beside ours.
+"""`ms-imagine report`: evaluation JSONs -> the paper's tables, with the paper's figures beside ours.
 
-    ms-imagine report runs/bench/experts.json [more.json or a folder of them ...] [--demos 10] [--merge]
+    ms-imagine report RESULTS [RESULTS ...] [--chart PNG] [--update FILE | --check FILE]
 
-One table per file: each task's successes out of its episodes, success_once with its standard error, success_at_end,
-the mean episode length and wall time, how the failures ended (the stage that could not be planned, or "executed"
-for an episode that ran to the end and missed), and the paper's figure for the same policy (the expert row for
-`--policy expert`, RPDiff's for `--policy pose`, the Imagination Policy's with ``--demos`` demos otherwise).
-BENCHMARKS.md's evaluation tables are this command's output.
+RESULTS are JSON files written by `ms-imagine eval --json` or `ms-imagine eval-pickpart --json`, or folders of them
+(searched recursively). The JSONs of one folder that share a policy and a demo count are one evaluation (an
+evaluation split over several processes writes one JSON per task), named by the folder's path below RESULTS (the
+folder's own name for the JSONs at its top); a JSON given on its own is named by its file name.
+
+The report prints every table its inputs cover:
+- ``main``: the RLBench tasks (the paper's Table 1), one row per evaluation, with the paper's rows (the Imagination
+  Policy with 1, 5 and 10 demos, RPDiff, the key-frame expert);
+- ``real-robot``: pick completions, place completions (of the picks) and success, as the paper's real-robot table;
+- ``long-horizon``: the chairs' first pick-place, the second (of the episodes whose first succeeded, as the paper
+  counts it: its overall rate is the product), overall, and the key-frame expert as the oracle;
+- ``articulated``: the microwave's grasp (the handle held after the pick) and open (success), and the oracle;
+- ``pick-part``: the pick-part ablation's min / mean / max errors;
+- ``detail NAME``: one evaluation task by task (successes, standard error, episode length, wall time, how the
+  failures ended, the paper's figure).
+
+``--update FILE`` rewrites each block of FILE between ``<!-- report TABLE -->`` and ``<!-- /report -->`` with that
+table (BENCHMARKS.md's result tables are such blocks, made from docs/results); ``--check FILE`` exits 1 where a
+block differs from what the results give.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
+import re
 import sys
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -22,20 +39,118 @@ import tyro
 
 from ms_imagine.usage import UsageError, input_file, output_file, run
 
-__all__ = ["Args", "main", "markdown_table"]
+__all__ = ["Args", "main", "markdown_table", "Evaluation", "load_results", "tables", "update_blocks"]
 
 
 @dataclass
 class Args:
     results: Annotated[list[str], tyro.conf.Positional]
-    """JSON files written by `ms-imagine eval --json`, or folders of them"""
+    """JSON files written by `ms-imagine eval --json` or `eval-pickpart --json`, or folders of them"""
     demos: int = 10
-    """the paper's column for learned policies: its figure with this many demos"""
-    merge: bool = False
-    """the tasks of all the files together (an evaluation split over several processes), one table per task group
-    (the paper's tables: rlbench, real-robot, long-horizon, articulated); the files must share a policy"""
+    """the demo count of an evaluation whose JSON does not record it (older files, or a policy without one)"""
     chart: Optional[str] = None
-    """also write a bar chart (PNG) of every task's success beside the paper's figure"""
+    """also write a bar chart (PNG) of every evaluated task's success beside the paper's figure"""
+    update: Optional[str] = None
+    """rewrite the report blocks (<!-- report TABLE --> ... <!-- /report -->) of this markdown file"""
+    check: Optional[str] = None
+    """exit 1 where a report block of this markdown file differs from what the results give"""
+
+
+POLICY_ORDER = ("imagine", "pose", "match", "expert")
+POLICY_NAMES = {"imagine": "Imagination Policy (ms-imagine)", "pose": "direct relative pose (ms-imagine)",
+                "match": "match policy (ms-imagine)", "expert": "key-frame expert (ms-imagine)"}
+
+
+@dataclass
+class Evaluation:
+    """One evaluation: the tasks of one policy with one demo count, from one folder (or file)."""
+    name: str
+    policy: str
+    demos: Optional[int]
+    tasks: list = field(default_factory=list)
+
+    def task(self, env_id: str) -> Optional[dict]:
+        return next((t for t in self.tasks if t["env_id"] == env_id), None)
+
+    @property
+    def label(self) -> str:
+        return POLICY_NAMES.get(self.policy, self.policy)
+
+
+# ------------------------------------------------------------------------------------------------------ reading
+def _read(path: Path) -> dict:
+    try:
+        data = json.loads(Path(input_file("results", path)).read_text())
+    except json.JSONDecodeError as e:
+        raise UsageError(f"{path}: not an evaluation JSON ({e})") from None
+    return data
+
+
+def _kind(data) -> Optional[str]:
+    if not isinstance(data, dict):
+        return None
+    if "tasks" in data or "episodes" in data:
+        return "eval"
+    if "protocol" in data and "pick" in data and "rot_err_deg" in (data.get("pick") or {}):
+        return "pick-part"
+    return None
+
+
+def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evaluation], dict[str, dict]]:
+    """The evaluations and pick-part results under the given files / folders (see the module docstring)."""
+    groups: dict[tuple, Evaluation] = {}
+    pickpart: dict[str, dict] = {}
+    for item in map(Path, given):
+        if item.is_dir():
+            found = sorted(item.rglob("*.json"))
+            if not found:
+                raise UsageError(f"results: {item} holds no .json files")
+        else:
+            found = [item]
+        for path in found:
+            data = _read(path)
+            kind = _kind(data)
+            if kind is None:
+                if not item.is_dir():
+                    raise UsageError(f"{path}: not an evaluation JSON (no tasks or episodes)")
+                continue  # another JSON in a results folder (e.g. a pose-proxy file)
+            if item.is_dir():
+                rel = str(path.parent.relative_to(item))
+                name = item.name if rel == "." else rel
+            else:
+                name = path.stem
+            if kind == "pick-part":
+                pickpart[f"{name}/{path.stem}" if item.is_dir() else name] = data
+                continue
+            for t in (data["tasks"] if "tasks" in data else [data]):
+                policy = str(t.get("policy") or data.get("policy"))
+                demos = None if policy == "expert" else (t.get("demos") or default_demos)
+                key = (name, policy, demos)
+                groups.setdefault(key, Evaluation(name, policy, demos)).tasks.append(t)
+    evals = list(groups.values())
+    names = Counter(e.name for e in evals)
+    for e in evals:  # one folder holding several policies or demo counts: say which in the name
+        if names[e.name] > 1:
+            e.name = f"{e.name} ({e.policy}" + ("" if e.demos is None else f", {e.demos} demos") + ")"
+    from ms_imagine.tasks.registry import task_ids
+
+    order = {e: i for i, e in enumerate(task_ids())}  # the paper's table order
+    for e in evals:
+        e.tasks.sort(key=lambda t: order.get(t["env_id"], len(order)))
+    evals.sort(key=lambda e: (POLICY_ORDER.index(e.policy) if e.policy in POLICY_ORDER else len(POLICY_ORDER),
+                              e.demos or 0, e.name))
+    return evals, pickpart
+
+
+# ------------------------------------------------------------------------------------------------------ tables
+def _pct(x: Optional[float], se: Optional[float] = None) -> str:
+    if x is None:
+        return "-"
+    return f"{100 * x:.1f}" + ("" if se is None else f" +- {100 * se:.1f}")
+
+
+def _paper(x: Optional[float]) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def _failures(episodes: list[dict]) -> str:
@@ -44,80 +159,240 @@ def _failures(episodes: list[dict]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(ends.items())) or "-"
 
 
-def _stages(ours: dict, paper: dict) -> str:
-    def fmt(k):
-        return f"{k} {100 * ours[k]:.1f}" + (f" ({paper[k]:.2f})" if k in paper else "")
-
-    return ", ".join(fmt(k) for k in ours) or "-"
-
-
 def markdown_table(data: dict, demos: int = 10) -> str:
-    from ms_imagine.eval.paper import paper_row as row_of, paper_stages, paper_success, short_name
+    """One evaluation task by task (``data``: {"policy", "tasks"} or one task's JSON), the paper's figure beside."""
+    from ms_imagine.eval.paper import paper_row as row_of, paper_success, short_name
 
     tasks = data["tasks"] if "tasks" in data else [data]
     policy = data.get("policy") or tasks[0].get("policy")
     paper_row = row_of(policy)
     paper_col = "paper, expert" if paper_row == "expert" else f"paper, {paper_row} ({demos} demos)"
-    staged = any(t.get("stages") for t in tasks)
     lines = [f"| task | successes | success_once | success_at_end | episode_len | wall s / episode | failures | "
-             f"{paper_col} |" + (" stages (paper, imagine) |" if staged else ""), "|---|---|---|---|---|---|---|---|" +
-             ("---|" if staged else "")]
+             f"{paper_col} |", "|---|---|---|---|---|---|---|---|"]
     means = []
     for t in tasks:
         eps = t["episodes"]
         k = sum(e["success_once"] for e in eps)
         wall = sum(e.get("wall_s", 0.0) for e in eps) / max(len(eps), 1)
-        paper = paper_success(t["env_id"], paper_row, demos)
         means.append(t["success_once"])
-        lines.append(f"| {short_name(t['env_id'])} | {k}/{len(eps)} | {100 * t['success_once']:.1f} +- "
-                     f"{100 * t['std_err']:.1f} | {100 * t['success_at_end']:.1f} | {t['episode_len']:.0f} | "
-                     f"{wall:.1f} | {_failures(eps)} | {'-' if paper is None else f'{paper:.2f}'} |" +
-                     (f" {_stages(t.get('stages') or {}, paper_stages(t['env_id']))} |" if staged else ""))
+        lines.append(f"| {short_name(t['env_id'])} | {k}/{len(eps)} | {_pct(t['success_once'], t['std_err'])} | "
+                     f"{_pct(t['success_at_end'])} | {t['episode_len']:.0f} | {wall:.1f} | {_failures(eps)} | "
+                     f"{_paper(paper_success(t['env_id'], paper_row, demos))} |")
     if len(tasks) > 1:
-        lines.append(f"| mean | | {100 * sum(means) / len(means):.1f} | | | | | |" + (" |" if staged else ""))
+        lines.append(f"| mean | | {100 * sum(means) / len(means):.1f} | | | | | |")
     return "\n".join(lines)
 
 
-def _read(path: Path) -> dict:
-    try:
-        data = json.loads(Path(input_file("results", path)).read_text())
-    except json.JSONDecodeError as e:
-        raise UsageError(f"{path}: not an evaluation JSON ({e})") from None
-    if not isinstance(data, dict) or ("tasks" not in data and "episodes" not in data):
-        raise UsageError(f"{path}: not an evaluation JSON (no tasks or episodes)")
-    return data
+def _main_table(evals: list[Evaluation]) -> Optional[str]:
+    from ms_imagine.eval.paper import paper_success, short_name
+    from ms_imagine.tasks.registry import task_ids
+
+    six = task_ids("rlbench")
+    rows = [e for e in evals if any(e.task(t) for t in six)]
+    if not rows:
+        return None
+    lines = ["| model | demos | " + " | ".join(short_name(t) for t in six) + " | mean |",
+             "|---|---|" + "---|" * (len(six) + 1)]
+    for e in rows:
+        cells = [e.task(t) for t in six]
+        mean = (sum(c["success_once"] for c in cells) / len(cells)) if all(cells) else None
+        lines.append(f"| {e.label} | {e.demos or ''} | "
+                     + " | ".join("-" if c is None else _pct(c["success_once"], c["std_err"]) for c in cells)
+                     + f" | {_pct(mean)} |")
+    for row, label, counts in (("imagine", "paper: Imagination Policy", (1, 5, 10)), ("rpdiff", "paper: RPDiff", (10,)),
+                               ("expert", "paper: key-frame expert", (None,))):
+        for n in counts:
+            vals = [paper_success(t, row, n) for t in six]
+            mean = sum(vals) / len(vals) if all(v is not None for v in vals) else None
+            lines.append(f"| {label} | {n or ''} | " + " | ".join(_paper(v) for v in vals) + f" | {_paper(mean)} |")
+    return "\n".join(lines)
+
+
+def _held(ep: dict, key: str = "pick") -> Optional[bool]:
+    h = ep.get("held_after_pick")
+    return None if h is None else bool(h.get(key, False))
+
+
+def _rate(k: int, n: int) -> str:
+    return f"{k}/{n} ({100 * k / n:.1f})" if n else "0/0"
+
+
+def _group_table(evals: list[Evaluation], group: str, headers: list[str], cells) -> Optional[str]:
+    """One row per evaluated task of ``group`` (the expert's evaluations are the oracle, not rows): task, model,
+    demos, then ``cells(evaluation, task)`` under ``headers``; None where no evaluation covers the group."""
+    from ms_imagine.eval.paper import short_name, task_group
+
+    rows = [(e, t) for e in evals if e.policy != "expert" for t in e.tasks if task_group(t["env_id"]) == group]
+    if not rows:
+        return None
+    head = ["task", "model", "demos", *headers]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for e, t in rows:
+        lines.append("| " + " | ".join([short_name(t["env_id"]), e.label, str(e.demos or ""), *cells(e, t)]) + " |")
+    return "\n".join(lines)
+
+
+def _oracle(evals: list[Evaluation], env_id: str) -> str:
+    t = next((e.task(env_id) for e in evals if e.policy == "expert" and e.task(env_id)), None)
+    return "-" if t is None else _pct(t["success_once"], t["std_err"])
+
+
+def _run_rates(eps: list[dict], num, den=None) -> tuple[Optional[float], Optional[float]]:
+    """The mean over runs of (episodes where num) / (episodes where den; all where None), with its standard error."""
+    rates = []
+    for r in sorted({x.get("run", 0) for x in eps}):
+        sel = [x for x in eps if x.get("run", 0) == r and (den is None or den(x))]
+        if sel:
+            rates.append(sum(1 for x in sel if num(x)) / len(sel))
+    if not rates:
+        return None, None
+    mean = sum(rates) / len(rates)
+    se = (math.sqrt(sum((v - mean) ** 2 for v in rates) / (len(rates) - 1) / len(rates)) if len(rates) > 1 else None)
+    return mean, se
+
+
+def _real_robot_table(evals: list[Evaluation]) -> Optional[str]:
+    from ms_imagine.eval.paper import paper_stages, paper_success
+
+    def cells(e, t):
+        eps = t["episodes"]
+        if all(_held(x) is not None for x in eps):
+            picked = [x for x in eps if _held(x)]
+            pick, place = _rate(len(picked), len(eps)), _rate(sum(x["success_once"] for x in picked), len(picked))
+        else:
+            pick = place = "-"  # an evaluation from before the grasps were recorded
+        p = paper_stages(t["env_id"])
+        paper = (p.get("pick"), p.get("place"), paper_success(t["env_id"], "imagine", e.demos))
+        return [pick, place, _pct(t["success_once"], t["std_err"]), " / ".join(map(_paper, paper))]
+
+    return _group_table(evals, "real-robot", ["pick completions", "place completions (of the picks)", "success",
+                                              "paper: pick / place / success"], cells)
+
+
+def _long_horizon_table(evals: list[Evaluation]) -> Optional[str]:
+    from ms_imagine.eval.paper import paper_stages, paper_success
+
+    def cells(e, t):
+        eps = t["episodes"]
+        first = _run_rates(eps, lambda x: x.get("cycle1_success", False))
+        second = _run_rates(eps, lambda x: x.get("cycle2_success", False), lambda x: x.get("cycle1_success", False))
+        p = paper_stages(t["env_id"])
+        paper = (p.get("cycle1_success"), p.get("cycle2_success"), paper_success(t["env_id"], "imagine", e.demos),
+                 paper_success(t["env_id"], "expert"))
+        return [_pct(*first), _pct(*second), _pct(t["success_once"], t["std_err"]), _oracle(evals, t["env_id"]),
+                " / ".join(map(_paper, paper))]
+
+    return _group_table(evals, "long-horizon", ["first pick-place", "second pick-place (of the first's)", "overall",
+                                                "oracle (ms-imagine expert)", "paper: first / second / overall / oracle"],
+                        cells)
+
+
+def _articulated_table(evals: list[Evaluation]) -> Optional[str]:
+    from ms_imagine.eval.paper import paper_success
+
+    def cells(e, t):
+        eps = t["episodes"]
+        grasp = _pct(*_run_rates(eps, lambda x: bool(_held(x)))) if all(_held(x) is not None for x in eps) else "-"
+        paper = (paper_success(t["env_id"], "imagine", e.demos), paper_success(t["env_id"], "expert"))
+        return [grasp, _pct(t["success_once"], t["std_err"]), _oracle(evals, t["env_id"]), " / ".join(map(_paper, paper))]
+
+    return _group_table(evals, "articulated", ["grasp (handle held after the pick)", "open (success)",
+                                               "oracle (ms-imagine expert)", "paper: success / oracle"], cells)
+
+
+def _pick_part_table(pickpart: dict[str, dict]) -> Optional[str]:
+    if not pickpart:
+        return None
+
+    def cells(r: dict) -> str:
+        rot, tr = r["rot_err_deg"], r["trans_err_cm"]
+        return (" / ".join(f"{rot[k]:.2f}" for k in ("min", "mean", "max")) + " | "
+                + " / ".join(f"{tr[k]:.2f}" for k in ("min", "mean", "max")))
+
+    lines = ["| run | held-out observations | pick rotation min / mean / max (deg) | pick translation (cm) | "
+             "place rotation (deg) | place translation (cm) |", "|---|---|---|---|---|---|"]
+    paper = None
+    for name, d in pickpart.items():
+        proto = d.get("protocol", {})
+        where = proto.get("data") or f"{proto.get('runs')} runs, seeds {proto.get('seed')}+"
+        lines.append(f"| {name} | {where} | " + " | ".join(cells(d[k]) if k in d else "- | -" for k in ("pick", "place"))
+                     + " |")
+        paper = paper or d.get("paper")
+    if paper:
+        lines.append("| paper | 100 runs | " + " | ".join(cells(paper[k]) for k in ("pick", "place")) + " |")
+    return "\n".join(lines)
+
+
+def tables(evals: list[Evaluation], pickpart: dict[str, dict]) -> dict[str, str]:
+    """Every table the results cover, by its block name (see the module docstring)."""
+    out = {}
+    for name, fn in (("main", lambda: _main_table(evals)), ("real-robot", lambda: _real_robot_table(evals)),
+                     ("long-horizon", lambda: _long_horizon_table(evals)),
+                     ("articulated", lambda: _articulated_table(evals)), ("pick-part", lambda: _pick_part_table(pickpart))):
+        table = fn()
+        if table is not None:
+            out[name] = table
+    for e in evals:
+        out[f"detail {e.name}"] = markdown_table(dict(policy=e.policy, tasks=e.tasks), e.demos or 10)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------------ blocks
+_BLOCK = re.compile(r"(<!-- report (?P<name>[^>]*?) -->\n)(?P<body>.*?)(<!-- /report -->)", re.S)
+
+
+def update_blocks(text: str, made: dict[str, str]) -> tuple[str, list[str]]:
+    """``text`` with each report block replaced by its table, and the names of the blocks that changed. A block whose
+    table the results do not cover is a UsageError naming the tables they do."""
+    changed = []
+
+    def repl(m):
+        name = m.group("name").strip()
+        if name not in made:
+            raise UsageError(f"report block {name!r}: the results give no such table; they give "
+                             + ", ".join(repr(k) for k in made))
+        body = made[name] + "\n"
+        if body != m.group("body"):
+            changed.append(name)
+        return m.group(1) + body + m.group(4)
+
+    return _BLOCK.sub(repl, text), changed
 
 
 def main(args: Args) -> int:
-    paths: list[Path] = []
-    for given in map(Path, args.results):
-        found = sorted(given.glob("*.json")) if given.is_dir() else [given]
-        if given.is_dir() and not found:
-            raise UsageError(f"results: {given} holds no .json files")
-        paths += found
+    if args.update is not None and args.check is not None:
+        raise UsageError("--update and --check: give one of them")
+    for flag, value in (("--update", args.update), ("--check", args.check)):
+        if value is not None:
+            input_file(flag, value)
     if args.chart is not None:
         output_file("--chart", args.chart)
-    loaded = [(str(p), _read(p)) for p in paths]
-    every = [t for _, d in loaded for t in (d["tasks"] if "tasks" in d else [d])]
-    policies = sorted({str(t.get("policy")) for t in every})
-    if (args.merge or args.chart is not None) and len(policies) > 1:
-        flag = "--merge" if args.merge else "--chart"
-        raise UsageError(f"{flag}: the files hold several policies ({', '.join(policies)}); one at a time")
-    if args.merge:
-        from ms_imagine.eval.paper import task_group
-        from ms_imagine.tasks.registry import TASK_GROUPS, task_ids
-
-        order = {e: i for i, e in enumerate(task_ids())}  # the paper's table order
-        every = sorted(every, key=lambda t: order.get(t["env_id"], len(order)))
-        groups = {g: [t for t in every if task_group(t["env_id"]) == g] for g in (*TASK_GROUPS, "other")}
-        loaded = [(f"{g} ({len(ts)} tasks)", dict(policy=policies[0], tasks=ts)) for g, ts in groups.items() if ts]
-    for title, data in loaded:
-        print(f"{title}, policy {data.get('policy')}:\n")
-        print(markdown_table(data, args.demos) + "\n")
+    evals, pickpart = load_results(args.results, args.demos)
+    made = tables(evals, pickpart)
+    target = args.update or args.check
+    if target is not None:
+        text = Path(target).read_text()
+        if not _BLOCK.search(text):
+            raise UsageError(f"{target}: no report blocks (<!-- report TABLE --> ... <!-- /report -->)")
+        new, changed = update_blocks(text, made)
+        if args.check is not None:
+            if changed:
+                print(f"{target}: out of date with the results: {', '.join(changed)} "
+                      f"(ms-imagine report {' '.join(args.results)} --update {target})", file=sys.stderr)
+                return 1
+            print(f"{target}: every report block matches the results")
+            return 0
+        tmp = Path(target).with_name(f".{Path(target).name}.tmp-{os.getpid()}")
+        tmp.write_text(new)
+        os.replace(tmp, target)
+        print(f"{target}: rewrote {', '.join(changed) if changed else 'nothing (up to date)'}")
+    else:
+        for name, table in made.items():
+            print(f"{name}:\n\n{table}\n")
     if args.chart is not None:
         from ms_imagine.eval.plots import success_bar_chart
 
-        print(f"wrote {success_bar_chart(every, policies[0], Path(args.chart), args.demos)}")
+        print(f"wrote {success_bar_chart(evals, Path(args.chart))}")
     return 0
 
 

@@ -231,6 +231,7 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
               **_stage_metrics({k: v for k, v in info.items()}))
     if result is not None:  # the step at which each key-frame (of each cycle: "pick_1", ...) was reached
         ep["keyframe_steps"] = {k: int(v) for k, v in result.exec.keyframe_steps.items()}
+        ep["held_after_pick"] = {k: bool(v) for k, v in result.exec.held_after_pick.items()}
     if image_path is not None and result is not None and result.imaginations:
         from ms_imagine.eval.plots import imagination_png
 
@@ -277,6 +278,8 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
                 policy = policies[r]
                 out["checkpoint"] = {k: v["path"] for k, v in policy.info.items()}
                 agent = ImagineAgent(policy, steps=args.flow_steps, reobserve=args.reobserve, candidates=args.candidates)
+            if args.policy != "expert":
+                out["demos"] = policy_demos(policy, env_id)
             episodes = []
             bar = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True, disable=args.quiet)
             for i in bar:
@@ -313,6 +316,14 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
     if stages:
         out["stages"] = {k: float(np.mean([e.get(k, False) for e in out["episodes"]])) for k in stages}
     return out
+
+
+def policy_demos(policy, env_id: str) -> int | None:
+    """How many demos of env_id the policy learned from (every model of it the same), None where unknown."""
+    from ms_imagine.dataset import demos_of_task
+
+    counts = {demos_of_task(v.get("data_summary"), env_id) for v in policy.info.values()}
+    return counts.pop() if len(counts) == 1 else None
 
 
 def _binomial_se(p: float, n: int) -> float:
@@ -409,8 +420,11 @@ def main(args: Args) -> int:
         print(f"wrote {args.json}" + (" (replacing the earlier file)" if replaced else ""))
         if len(results) > 1:
             from ms_imagine.eval.plots import success_bar_chart
+            from ms_imagine.eval.report import Evaluation
 
-            png = success_bar_chart(results, args.policy, Path(args.json).with_suffix(".png"))
+            demos = {r.get("demos") for r in results}
+            evaluation = Evaluation(Path(args.json).stem, args.policy, demos.pop() if len(demos) == 1 else None, results)
+            png = success_bar_chart([evaluation], Path(args.json).with_suffix(".png"))
             print(f"wrote {png}")
     for label, root, pattern in (("videos", args.video_dir, "*.mp4"), ("imagination pictures", image_root(args), "*.png")):
         for env_id in env_ids if root is not None else ():

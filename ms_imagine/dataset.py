@@ -46,6 +46,8 @@ __all__ = [
     "read_training_set",
     "write_training_set",
     "merge_training_sets",
+    "episodes_per_env",
+    "demos_of_task",
     "preprocess_cloud",
     "ImagineDataset",
     "toy_gripper_cloud",
@@ -407,7 +409,28 @@ class ImagineDataset(Dataset):
             "instructions": count(lambda s: s.instruction),
             "texts": sorted({conditioning_text(s.kind, s.instruction) for s in self.samples}),
             "episodes": len({(s.env_id, s.episode_id) for s in self.samples}),
+            "episodes_per_env": episodes_per_env(self.samples),
         }
+
+
+def episodes_per_env(samples: Iterable[Sample]) -> dict[str, int]:
+    """How many demos (episodes) of each task the samples come from."""
+    episodes: dict[str, set] = {}
+    for s in samples:
+        episodes.setdefault(s.env_id, set()).add(s.episode_id)
+    return {e: len(v) for e, v in sorted(episodes.items())}
+
+
+def demos_of_task(summary: dict | None, env_id: str) -> int | None:
+    """The number of demos of ``env_id`` a data summary (a checkpoint's ``data_summary``) covers; None where it has
+    none. Summaries written before ``episodes_per_env`` existed give their mean per task (their sets are balanced)."""
+    summary = summary or {}
+    if "episodes_per_env" in summary:
+        return summary["episodes_per_env"].get(env_id)
+    envs = summary.get("env_ids") or {}
+    if env_id not in envs or not summary.get("episodes"):
+        return None
+    return round(summary["episodes"] / len(envs))
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -72,7 +72,7 @@ class PlugFlowerEnv(RealRobotTaskEnv):
     GROUP = "real-robot"
     SHORT_NAME = "plug-flower"
     PAPER_ORDER = 8
-    PAPER = {"imagine": {10: 93.3}}
+    PAPER = {"imagine": {10: 93.3}, "stages": {"pick": 100.0, "place": 93.3}}  # place: of the picks
 
     INSTRUCTIONS = (
         "plug the flower into the mug",

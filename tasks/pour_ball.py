@@ -75,7 +75,7 @@ class PourBallEnv(RealRobotTaskEnv):
     GROUP = "real-robot"
     SHORT_NAME = "pour-ball"
     PAPER_ORDER = 9
-    PAPER = {"imagine": {10: 93.3}}
+    PAPER = {"imagine": {10: 93.3}, "stages": {"pick": 93.3, "place": 100.0}}  # place: of the picks
     # pour: keep holding the cup at the place key-frame, and let the ball settle
     EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, release=False, hold_steps=30)
 

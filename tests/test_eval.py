@@ -28,6 +28,7 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     assert isinstance(data["success_once"], float) and data["success_once"] == 1.0
     (ep,) = data["episodes"]
     assert ep["seed"] == R.TEST_SEED and ep["success_once"] and ep["failed_stage"] is None
+    assert ep["held_after_pick"] == {"pick": True}  # the pick completion the real-robot table counts
     import gymnasium as gym
 
     assert 0 < ep["episode_len"] <= gym.spec(env_id).max_episode_steps  # within the task's time limit
@@ -82,6 +83,7 @@ def test_imagine_policy_end_to_end_with_tiny_checkpoint(phone_training_set, tmp_
     data = json.loads((tmp_path / "out.json").read_text())
     assert JSON_KEYS <= set(data) and data["policy"] == "imagine"
     assert set(data["checkpoint"]) == {"pick", "place"}
+    assert data["demos"] == 2  # the phone training set's two demos, read from the checkpoints' data summary
     (ep,) = data["episodes"]
     assert ep["error"] is None, ep["error"]
     assert (tmp_path / "img" / "PhoneOnBase-v1").glob("*.png")

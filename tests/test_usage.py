@@ -244,15 +244,24 @@ def test_report_turns_evaluation_jsons_into_markdown(tmp_path):
     path = tmp_path / "r.json"
     path.write_text(json.dumps(task))
     out = run("report", path)
-    assert out.returncode == 0 and "phone-on-base" in out.stdout
+    assert out.returncode == 0 and "detail r:" in out.stdout and "phone-on-base" in out.stdout
     (tmp_path / "halves").mkdir()
     for name, env_id in (("a.json", "PhoneOnBase-v1"), ("b.json", "StackWine-v1")):
         (tmp_path / "halves" / name).write_text(json.dumps({**task, "env_id": env_id}))
-    out = run("report", tmp_path / "halves", "--merge", "--chart", tmp_path / "chart.png")  # split evaluation
-    assert out.returncode == 0 and out.stdout.count("| mean |") == 1 and "| stack-wine |" in out.stdout
+    out = run("report", tmp_path / "halves", "--chart", tmp_path / "chart.png")  # an evaluation split in two
+    assert out.returncode == 0 and out.stdout.count("| mean | |") == 1 and "detail halves:" in out.stdout
     assert (tmp_path / "chart.png").stat().st_size > 1000
-    (tmp_path / "halves" / "c.json").write_text(json.dumps({**task, "policy": "match"}))
-    assert_usage_error(run("report", tmp_path / "halves", "--merge"), "--merge", "several policies")
+    doc = tmp_path / "doc.md"
+    doc.write_text("# results\n<!-- report main -->\n<!-- /report -->\n")
+    check = run("report", tmp_path / "halves", "--check", doc)
+    assert check.returncode == 1 and "main" in check.stderr and "--update" in check.stderr
+    assert run("report", tmp_path / "halves", "--update", doc).returncode == 0
+    assert "| key-frame expert (ms-imagine) |  | 50.0 +- 35.0 | 50.0 +- 35.0 | - |" in doc.read_text()
+    assert run("report", tmp_path / "halves", "--check", doc).returncode == 0
+    assert_usage_error(run("report", tmp_path / "halves", "--check", doc, "--update", doc), "--update", "--check")
+    assert_usage_error(run("report", tmp_path / "halves", "--check", tmp_path / "none.md"), "--check")
+    (tmp_path / "plain.md").write_text("no blocks\n")
+    assert_usage_error(run("report", tmp_path / "halves", "--update", tmp_path / "plain.md"), "no report blocks")
     (tmp_path / "bad.json").write_text("{}")
     assert_usage_error(run("report", tmp_path / "bad.json"), "not an evaluation JSON")
 

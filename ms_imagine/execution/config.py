@@ -104,6 +104,9 @@ class ExecResult:
     """the stage that could not be planned (None when all were executed); "error: ..." for an exception"""
     keyframe_steps: dict = field(default_factory=dict)
     """env step index (elapsed_steps) at which each key-frame pose was reached, named by ``Keyframe.key``"""
+    held_after_pick: dict = field(default_factory=dict)
+    """whether the moved object was in the hand after each pick stage ran (False where the pick could not be planned),
+    named by ``Keyframe.key``: the paper's pick completions (and the microwave's grasp)"""
     elapsed_steps: int = 0
     info: dict = field(default_factory=dict)
     message: str = ""

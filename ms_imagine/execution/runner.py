@@ -95,19 +95,24 @@ def _place_first_reachable(ex: KeyframeExecutor, preplace, place) -> None:
 def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> ExecResult:
     """Run every cycle of the task on a reset env (see the module docstring). ``decide(k)`` returns (pick, preplace,
     place) for cycle k; preplace / place may be None where the cycle has no such key-frame. ``cfg``: default the
-    task's EXEC_CONFIG. The result is the last cycle's, with every cycle's key-frame steps (named by Keyframe.key)."""
+    task's EXEC_CONFIG. The result is the last cycle's, with every cycle's key-frame steps and grasps after the pick
+    (named by Keyframe.key)."""
     base = env.unwrapped
     cfg = cfg or exec_config(env)
     steps: dict = {}
+    held: dict = {}
     res = None
     for k in range(base.num_cycles):
         base.set_cycle(k)
         kinds = {kf.kind for kf in base.cycle_keyframes(k)}
         ex = KeyframeExecutor(env, cfg)
         failed = None
+        pick_key = "pick" if k == 0 else f"pick_{k}"
+        held[pick_key] = False
         try:
             pick, preplace, place = decide(k)
             _pick_first_reachable(ex, pick)
+            held[pick_key] = bool(base.agent.is_grasping(base.moved_object)[0])
             if "place" in kinds:
                 if cfg.place_motion == "screw":
                     ex.place_screw(place)
@@ -125,6 +130,7 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
         if failed is not None:
             break
     res.keyframe_steps = steps
+    res.held_after_pick = held
     return res
 
 

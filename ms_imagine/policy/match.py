@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ms_imagine.dataset import Sample, conditioning_text, read_training_set
+from ms_imagine.dataset import Sample, conditioning_text, episodes_per_env, read_training_set
 from ms_imagine.geometry import invert_transform, pick_action, place_action
 from ms_imagine.point_registration import Fit, Prepared, prepare, register
 
@@ -73,7 +73,8 @@ class MatchPolicy:
         samples, attrs = read_training_set(path)
         tcp = attrs.get("tcp_in_gripper")
         tcp = None if tcp is None else np.asarray(json.loads(tcp) if isinstance(tcp, str) else tcp).reshape(4, 4)
-        summary = {"env_ids": sorted({s.env_id for s in samples}), "texts": sorted({conditioning_text(s.kind, s.instruction) for s in samples})}
+        summary = {"env_ids": sorted({s.env_id for s in samples}), "episodes_per_env": episodes_per_env(samples),
+                   "texts": sorted({conditioning_text(s.kind, s.instruction) for s in samples})}
         info = {k: {"path": str(path), "step": None, "data_summary": summary} for k in ("pick", "place")}
         return cls(samples, tcp_in_gripper=tcp, info=info, **kw)
 
