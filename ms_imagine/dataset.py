@@ -267,14 +267,16 @@ class ImagineDataset(Dataset):
     def __init__(self, paths: str | os.PathLike | Sequence[str | os.PathLike], kind: str, num_points: int,
                  voxel_size: float = 0.004, augment: bool = True, center_place_target: bool = True,
                  sample_kinds: Sequence[str] | None = None, rotate_a: bool = True, keep_min: float = 1.0,
-                 place_frame: str = "world", frame_flips: bool = False) -> None:
+                 place_frame: str = "world", frame_flips: bool = False, placement_pca: bool = True) -> None:
         """sample_kinds: the sample kinds to use (default KIND_GROUPS[kind]); e.g. kind "place" with ("pick",) is a
         pair-generation model of the pick samples (the pick-part ablation's "place" row).  keep_min < 1 (with
         augment): each draw keeps a uniform fraction in [keep_min, 1] of the voxelised points (random downsampling;
         the frame is that of the kept points).  place_frame "placement" (kind "place"): the target is P_ab in the
         drawn P_a's canonical frame (`dense_frame`), so its P_a rows are the drawn P_a's canonical coordinates
-        (ImagineConfig.place_frame); center_place_target is then moot.  frame_flips (with augment): each draw's
-        frames get a random proper sign flip (ImagineConfig.frame_flips)."""
+        (ImagineConfig.place_frame); center_place_target is then moot.  placement_pca False: the target stays in
+        the drawn P_a's centred, rotated coordinates, for a model that puts it in a frame it learns (encoder_frame
+        "vn").  frame_flips (with augment): each draw's frames get a random proper sign flip
+        (ImagineConfig.frame_flips)."""
         if place_frame not in ("world", "placement"):
             raise ValueError(f"place_frame={place_frame!r}: must be 'world' or 'placement'")
         if not 0.0 < keep_min <= 1.0:
@@ -298,6 +300,7 @@ class ImagineDataset(Dataset):
         self.rotate_a = rotate_a
         self.keep_min = keep_min
         self.place_frame = place_frame if kind == "place" else "world"
+        self.placement_pca = placement_pca
         self.frame_flips = frame_flips
         self.samples: list[Sample] = []
         self.file_attrs: dict[str, dict] = {}
@@ -344,7 +347,9 @@ class ImagineDataset(Dataset):
             # world -> the sample's P_a coordinates (T_a^-1) -> the drawn P_a's centred, rotated, canonical coordinates
             Ta = torch.from_numpy(s.Ta).double()
             original = (target - Ta[:3, 3]) @ Ta[:3, :3]
-            target = (original - torch.from_numpy(s.pa[:, :3]).double().mean(0)) @ ra.T @ frame_a.double()
+            target = (original - torch.from_numpy(s.pa[:, :3]).double().mean(0)) @ ra.T
+            if self.placement_pca:
+                target = target @ frame_a.double()
         elif self.kind == "place" and self.center_place_target:
             target = target - pab.mean(0)
         return {"pa": pa, "pb": pb, "target": target.float(), "text": conditioning_text(s.kind, s.instruction),

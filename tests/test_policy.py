@@ -81,7 +81,7 @@ def test_config_presets_and_validation():
     assert cpu.encoder_frame == "pca" and cpu.sample_steps <= 50
     assert paper.feat_dim + paper.lang_dim + paper.time_dim + paper.mask_dim + 3 == 163
     assert ImagineConfig.from_dict(cpu.to_dict()) == cpu
-    for field, value in [("num_points", 0), ("encoder", "dgcnn"), ("encoder_frame", "vn"), ("noise_std", -1.0),
+    for field, value in [("num_points", 0), ("encoder", "dgcnn"), ("encoder_frame", "so3"), ("noise_std", -1.0),
                          ("gen_channels", ()), ("time_dim", 31), ("lr_schedule", "step")]:
         with pytest.raises(ValueError, match=field):
             cpu.replace(**{field: value})
@@ -91,6 +91,9 @@ def test_config_presets_and_validation():
         paper.replace(gen_resolutions=(8,))
     with pytest.raises(ValueError, match="encoder_align"):
         paper.replace(encoder_align=True)  # raw xyz: nothing to align
+    with pytest.raises(ValueError, match="dense_frames"):
+        cpu.replace(encoder_frame="vn")  # a learned frame: no PCA frames to compute
+    assert cpu.replace(encoder_frame="vn", dense_frames=False).place_frame == "placement"
     with pytest.raises(ValueError, match="unknown config"):
         get_config("gpu")
 
@@ -116,9 +119,11 @@ def test_voxelize_average_and_trilinear_devoxelize():
     assert torch.allclose(out[0].T, pts[0] * torch.tensor([1.0, 2.0, 3.0]), atol=1e-4)
 
 
-@pytest.mark.parametrize("preset,frame", [("paper", "none"), ("paper", "pca"), ("cpu", "pca"), ("cpu", "none")])
+@pytest.mark.parametrize("preset,frame", [("paper", "none"), ("paper", "pca"), ("cpu", "pca"), ("cpu", "none"),
+                                          ("cpu", "vn")])
 def test_encoder_shapes_permutation_and_invariance(preset, frame):
-    cfg = tiny(preset, encoder_frame=frame, **({"place_frame": "world"} if frame == "none" else {}))
+    cfg = tiny(preset, encoder_frame=frame, **({"place_frame": "world"} if frame == "none" else {}),
+               **({"dense_frames": False} if frame == "vn" else {}))
     torch.manual_seed(0)
     enc = PointEncoder(cfg).eval()
     x = make_toy_cloud(2, 64)
@@ -130,7 +135,7 @@ def test_encoder_shapes_permutation_and_invariance(preset, frame):
     xr = x.clone()
     xr[..., :3] = x[..., :3] @ R.T + 0.3
     diff = (enc(xr) - out).abs().max()
-    if frame == "pca":
+    if frame in ("pca", "vn"):
         assert diff < 1e-4  # rotation/translation invariant by construction
     else:
         assert diff > 1e-3  # raw xyz: only augmentation can teach invariance
@@ -156,6 +161,24 @@ def test_learned_alignment_is_a_rotation_and_keeps_invariance():
     xr = x.clone()
     xr[..., :3] = x[..., :3] @ g.T - 0.2
     assert (enc(xr) - enc(x)).abs().max() < 1e-4
+
+
+def test_vn_frame_is_an_equivariant_rotation():
+    """The learned frame of a rotated cloud is the rotation times the frame of the cloud (so the canonical
+    coordinates x @ R do not change), and it is a proper rotation, for random weights."""
+    from ms_imagine.policy.vn import VNFrame
+
+    torch.manual_seed(0)
+    net = VNFrame(16)
+    x = make_toy_cloud(3, 128)[..., :3].double()
+    x = x - x.mean(1, keepdim=True)
+    net = net.double()
+    R = net(x)
+    assert torch.allclose(R.transpose(-1, -2) @ R, torch.eye(3, dtype=torch.float64).expand(3, 3, 3), atol=1e-9)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(3, dtype=torch.float64), atol=1e-9)
+    Q = random_rotations(3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    assert torch.allclose(net(x @ Q.transpose(-1, -2)), Q @ R, atol=1e-8)
+    assert (R[0] - R[1]).abs().max() > 1e-3  # not a constant: each cloud gets its own frame
 
 
 def make_toy_cloud(batch: int, n: int, seed: int = 0) -> torch.Tensor:
@@ -580,21 +603,29 @@ def test_train_cli_resume_and_policy(tmp_path, toy_pick, toy_place):
 # the paper's propositions on a model trained on an augmented toy set
 
 
-@pytest.fixture(scope="module")
-def trained_toy(tmp_path_factory, toy_pick, toy_place):
-    """Picker and placer (cpu config, 64 points) trained briefly on augmented toy sets (the exact propositions hold
-    for any weights; a well-trained model is measured by `python -m ms_imagine.policy.bench`)."""
-    out = tmp_path_factory.mktemp("trained")
-    common = dict(config="cpu", batch_size=8, num_points=64, quiet=True, threads=1)
+def _trained_toy(out: Path, toy_pick, toy_place, encoder_frame: str | None = None) -> Policy:
+    common = dict(config="cpu", batch_size=8, num_points=64, quiet=True, threads=1, encoder_frame=encoder_frame)
     pick = train_main(Args(data=[toy_pick], kind="pick", steps=60, out=out / "pick", **common))
     place = train_main(Args(data=[toy_place], kind="place", steps=30, out=out / "place", **common))
     return Policy.from_checkpoints(pick=pick["model"], place=place["model"], steps=10)
 
 
-def test_propositions_exact_on_the_same_points(trained_toy, toy_pick, toy_place):
+@pytest.fixture(scope="module")
+def trained_toy(tmp_path_factory, toy_pick, toy_place):
+    """Picker and placer (cpu config, 64 points) trained briefly on augmented toy sets (the exact propositions hold
+    for any weights; a well-trained model is measured by `python -m ms_imagine.policy.bench`)."""
+    return _trained_toy(tmp_path_factory.mktemp("trained"), toy_pick, toy_place)
+
+
+@pytest.mark.parametrize("encoder_frame", ["pca", "vn"])
+def test_propositions_exact_on_the_same_points(encoder_frame, trained_toy, toy_pick, toy_place, tmp_path):
     """Invariant encoder + the same noise + the same points (no voxel grid): Prop. 2 (pick) and Prop. 1 (place)
-    hold to float precision, for rigid motions (rotation + translation) of the inputs."""
-    policy = trained_toy
+    hold to float precision, for rigid motions (rotation + translation) of the inputs; with the PCA frame (the cpu
+    config) and with the learned Vector-Neuron frame, in which the place target is expressed."""
+    policy = trained_toy if encoder_frame == "pca" else _trained_toy(tmp_path, toy_pick, toy_place, "vn")
+    assert policy.place_model.cfg.encoder_frame == encoder_frame
+    # float32 error: the PCA frame is computed in float64, the learned one by float32 layers
+    tol_deg, tol_m = (1e-3, 1e-6) if encoder_frame == "pca" else (2e-2, 1e-4)
     policy.voxel_size = 0.0  # the voxel grid is fixed in space, so it would pick other points after a rotation
     gen = torch.Generator().manual_seed(7)
     s = read_training_set(toy_pick)[0][0]
@@ -609,7 +640,7 @@ def test_propositions_exact_on_the_same_points(trained_toy, toy_pick, toy_place)
         policy.generator.manual_seed(0)
         pred = policy.predict_pick(moved, s.instruction)
         r, t = pose_err(pred.pose, g.numpy() @ base.pose)
-        assert r < 1e-3 and t < 1e-6, (r, t)
+        assert r < tol_deg and t < tol_m, (r, t)
     sp = read_training_set(toy_place)[0][0]
     pa, pb = torch.from_numpy(sp.pa[:n]).double(), torch.from_numpy(sp.pb[:n]).double()
     policy.generator.manual_seed(0)
@@ -622,7 +653,7 @@ def test_propositions_exact_on_the_same_points(trained_toy, toy_pick, toy_place)
         pred = policy.predict_place(pa2, pb2, sp.instruction, np.eye(4))
         expect = ga.numpy() @ base.motion @ np.linalg.inv(gb.numpy())
         r, t = pose_err(pred.motion, expect)
-        assert r < 1e-3 and t < 1e-6, (r, t)
+        assert r < tol_deg and t < tol_m, (r, t)
     policy.voxel_size = None
 
 

@@ -20,13 +20,13 @@ import numpy as np
 import torch
 import tyro
 
-from ms_imagine.dataset import ImagineDataset, Sample, make_toy_set, read_training_set
+from ms_imagine.dataset import Sample, make_toy_set, read_training_set
 from ms_imagine.geometry import rotation_angle_deg, transform_points
 
 from .model import make_model
 from .policy import Policy
 from .train import Args as TrainArgs
-from .train import collate, config_or_usage_error, parse_set
+from .train import collate, config_or_usage_error, parse_set, training_dataset
 from .train import main as train_main
 
 __all__ = ["pose_errors", "eval_pick", "eval_place", "step_time", "summarise"]
@@ -79,9 +79,7 @@ def step_time(cfg, kind: str, data: Path | Sequence[Path], steps: int = 20, warm
     profile_rows > 0: also the torch.profiler table of the timed steps (operators by self CPU time), as text."""
     from contextlib import nullcontext
 
-    ds = ImagineDataset(data, kind, cfg.num_points, cfg.voxel_size,
-                        rotate_a=not (kind == "pick" and cfg.pick_gripper_canonical), place_frame=cfg.place_frame,
-                        frame_flips=cfg.frame_flips)
+    ds = training_dataset(cfg, data, kind)
     model = make_model(cfg, kind).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
     cast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if autocast == "bf16" else nullcontext

@@ -14,7 +14,7 @@ __all__ = ["ImagineConfig", "CONFIGS", "get_config", "ConfigMismatchError"]
 
 _ENCODERS = ("pvcnn", "pointnet")
 _GENERATORS = ("pvcnn", "pointnet")
-_FRAMES = ("none", "pca")
+_FRAMES = ("none", "pca", "vn")
 _LANGUAGES = ("hashed", "clip")
 _SCHEDULES = ("cosine", "exponential", "constant")
 _PLACE_FRAMES = ("world", "placement")
@@ -57,8 +57,13 @@ class ImagineConfig:
     """Point encoder backbone: "pvcnn" (point-voxel CNN, pure PyTorch) or "pointnet" (ablation)."""
     encoder_frame: str = "none"
     """Input frame of the encoders: "none" (raw centred xyz; rotation invariance only from SO(3) augmentation, as in
-    the paper) or "pca" (xyz in the cloud's PCA frame with third-moment sign disambiguation: rotation invariant by
-    construction, which makes the paper's Propositions exact)."""
+    the paper), "pca" (xyz in the cloud's PCA frame with third-moment sign disambiguation: rotation invariant by
+    construction, which makes the paper's Propositions exact) or "vn" (xyz in a frame that a small Vector-Neuron
+    network predicts, rotation-equivariant by construction and trained by the flow loss, Kaba et al. 2023: invariant
+    like "pca", without its jumps on near-symmetric shapes; ms_imagine.policy.vn). With place_frame "placement",
+    the place target is expressed in the placement's learned frame."""
+    vn_channels: int = 32
+    """Width (vector channels) of the "vn" frame network."""
     dense_frames: bool = False
     """With encoder_frame "pca": compute each cloud's frame from the whole voxelised cloud (preprocessing passes it
     to the model) instead of from the num_points the encoder sees, whose random draws flip a near-symmetric cloud's
@@ -154,7 +159,7 @@ class ImagineConfig:
             if not isinstance(value, tuple) or not value or not all(isinstance(v, int) and v > 0 for v in value):
                 bad(name, value, "must be a non-empty tuple of positive ints")
         for name in ("num_points", "encoder_global", "feat_dim", "hash_dim", "lang_dim", "time_dim", "mask_dim",
-                     "sample_steps", "batch_size"):
+                     "sample_steps", "batch_size", "vn_channels"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 bad(name, value, "must be a positive int")
@@ -180,8 +185,14 @@ class ImagineConfig:
                 'place_frame="placement"')
         if self.place_frame not in _PLACE_FRAMES:
             bad("place_frame", self.place_frame, f"must be one of {_PLACE_FRAMES}")
-        if self.place_frame == "placement" and not (self.encoder_frame == "pca" and self.dense_frames):
-            bad("place_frame", self.place_frame, 'the placement\'s frame needs encoder_frame="pca" and dense_frames')
+        if self.place_frame == "placement" and not ((self.encoder_frame == "pca" and self.dense_frames)
+                                                     or self.encoder_frame == "vn"):
+            bad("place_frame", self.place_frame, 'the placement\'s frame needs encoder_frame="pca" with dense_frames, '
+                'or encoder_frame="vn"')
+        if self.encoder_frame == "vn" and self.dense_frames:
+            bad("dense_frames", self.dense_frames, 'computes PCA frames: encoder_frame="vn" learns its own')
+        if self.encoder_frame == "vn" and self.predicts == "pose":
+            bad("encoder_frame", self.encoder_frame, 'the pose baseline expresses its target in PCA frames: use "pca"')
         if self.language not in _LANGUAGES:
             bad("language", self.language, f"must be one of {_LANGUAGES}")
         if self.lr_schedule not in _SCHEDULES:

@@ -1,8 +1,9 @@
 """Point encoders phi_a, phi_b: XYZ + RGB in, a 64-d feature per point out.
 
 `PointEncoder` wraps a backbone (PVCNN or PointNet) with the input frame: "none" feeds the centred xyz (the paper:
-rotation invariance is learned from SO(3) augmentation) and "pca" feeds xyz in the cloud's canonical PCA frame
-(`frames.pca_frame`), so the features are invariant to rotating and translating the input by construction.
+rotation invariance is learned from SO(3) augmentation), "pca" feeds xyz in the cloud's canonical PCA frame
+(`frames.pca_frame`) and "vn" in a learned equivariant frame (`vn.VNFrame`), so with either of the last two the
+features are invariant to rotating and translating the input by construction.
 Both are permutation-equivariant: permuting the input points permutes the output features the same way.
 """
 
@@ -83,15 +84,27 @@ class PointEncoder(nn.Module):
         # function of its canonical coordinates, which this makes easy to express precisely
         self.skip = nn.Linear(in_ch, cfg.feat_dim)
         self.align = RotationAlign(in_ch) if cfg.encoder_align and self.frame == "pca" else None
+        if self.frame == "vn":
+            from .vn import VNFrame  # (vn builds on this module's rotation_from_6d)
+
+            self.vn_frame = VNFrame(cfg.vn_channels)
+
+    def learned_frame(self, xyz: torch.Tensor) -> torch.Tensor:
+        """The "vn" frame (B, 3, 3) of the points xyz (B, N, 3), computed on them centred."""
+        return self.vn_frame(xyz - xyz.mean(dim=1, keepdim=True))
 
     def canonical_xyz(self, xyz: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
-        """frame (B, 3, 3): a PCA frame computed by the caller on the whole cloud, which is centred already (see
-        ImagineConfig.dense_frames); None: the frame of these points."""
+        """frame (B, 3, 3): a frame computed by the caller for a cloud that is centred already (a PCA frame of the
+        whole cloud, ImagineConfig.dense_frames; the model's own learned frame of a placement, whose target is
+        expressed in it); None: the frame of these points, centred on their mean."""
+        if self.frame in ("pca", "vn") and frame is not None:
+            return xyz @ frame.to(xyz)
         if self.frame == "pca":
-            if frame is not None:
-                return xyz @ frame.to(xyz)
             return to_canonical(xyz)
-        return xyz - xyz.mean(dim=1, keepdim=True)
+        centred = xyz - xyz.mean(dim=1, keepdim=True)
+        if self.frame == "vn":
+            return centred @ self.vn_frame(centred)
+        return centred
 
     def forward(self, points: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
         if points.ndim != 3 or points.shape[-1] < 3:

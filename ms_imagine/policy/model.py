@@ -34,10 +34,10 @@ def encoder_frames(model: nn.Module, pa: torch.Tensor, pb: torch.Tensor, texts: 
     that the batch sizes agree.  frames: (frame_a, frame_b) from preprocessing, or None."""
     if pa.shape[0] != pb.shape[0] or len(texts) != pa.shape[0]:
         raise ValueError(f"batch sizes differ: pa {pa.shape[0]}, pb {pb.shape[0]}, texts {len(texts)}")
-    if frames is None or model.cfg.encoder_frame != "pca":
+    if frames is None or model.cfg.encoder_frame == "none":
         return None, None
     fa, fb = frames
-    return (fa if model.phi_a.frame == "pca" else None), fb
+    return (fa if model.phi_a.frame == model.cfg.encoder_frame else None), fb
 
 
 class ImaginationModel(nn.Module):
@@ -55,6 +55,12 @@ class ImaginationModel(nn.Module):
         self.generator = make_generator(cfg)
         self.holds_a = kind == "pick" or cfg.place_frame == "placement"
         """P_a's part of the imagined cloud is given (a_hold), not generated."""
+        self.learns_target_frame = kind == "place" and self.holds_a and self.phi_a.frame == "vn"
+        """The place target is expressed in the placement's learned frame, which the model computes itself."""
+
+    def placement_frame(self, pa: torch.Tensor) -> torch.Tensor:
+        """The learned frame (B, 3, 3) of the placement clouds pa (B, n_a, C) (a model that learns_target_frame)."""
+        return self.phi_a.learned_frame(pa[..., :3])
 
     # --- conditioning (once per generation) ------------------------------------------------------------------
     def condition(self, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str], frames=None) -> dict:
@@ -78,6 +84,10 @@ class ImaginationModel(nn.Module):
         B, n_a = pa.shape[0], pa.shape[1]
         if target.shape != (B, n_a + pb.shape[1], 3):
             raise ValueError(f"target must be (B, n_a + n_b, 3) = {(B, n_a + pb.shape[1], 3)}; got {tuple(target.shape)}")
+        if self.learns_target_frame:  # the target in the placement's learned frame, as the placement is fed
+            frame_a = self.placement_frame(pa)
+            target = target @ frame_a.detach()
+            frames = (frame_a, None)
         ctx = self.condition(pa, pb, texts, frames)
         if x0 is None:
             x0 = torch.randn_like(target) * self.cfg.noise_std
@@ -109,6 +119,8 @@ class ImaginationModel(nn.Module):
         if steps < 1:
             raise ValueError(f"steps={steps}: must be >= 1")
         B, n_a, n_b = pa.shape[0], pa.shape[1], pb.shape[1]
+        if self.learns_target_frame:
+            frames = (self.placement_frame(pa), None)
         ctx = self.condition(pa, pb, texts, frames)
         if x0 is None:
             x0 = torch.randn(B, n_a + n_b, 3, generator=generator, device="cpu") * self.cfg.noise_std

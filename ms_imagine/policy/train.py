@@ -71,9 +71,9 @@ class Args:
     predicts: Literal["points", "pose"] | None = None
     """Override what the model generates: "points" (the Imagination Policy) or "pose" (the direct relative-pose
     baseline, RPDiff-style: loaded by `ms-imagine eval --policy pose`)."""
-    encoder_frame: Literal["none", "pca"] | None = None
+    encoder_frame: Literal["none", "pca", "vn"] | None = None
     """Override the config's encoder input frame (ablation: "none" = raw xyz + SO(3) augmentation only, the place
-    target in the world frame: the paper's recipe)."""
+    target in the world frame: the paper's recipe; "vn": a learned equivariant frame, ImagineConfig.encoder_frame)."""
     set: tuple[str, ...] = ()
     """Other config fields as KEY=VALUE (VALUE in JSON), e.g. --set gen_channels=[256,256,256] dropout=0.1."""
     quiet: bool = False
@@ -135,6 +135,17 @@ def config_or_usage_error(name: str, overrides: dict):
         raise UsageError(f"--set / --config: {e}") from None
 
 
+def training_dataset(cfg, data, kind: str, sample_kinds=None):
+    """The augmented Dataset a model of config ``cfg`` trains on (pick or place samples of the ``data`` files)."""
+    from ms_imagine.dataset import ImagineDataset
+
+    return ImagineDataset(data, kind, cfg.num_points, cfg.voxel_size, augment=True,
+                          center_place_target=cfg.center_place_target, sample_kinds=sample_kinds,
+                          rotate_a=not (kind == "pick" and cfg.pick_gripper_canonical),
+                          keep_min=cfg.augment_keep_min, place_frame=cfg.place_frame, frame_flips=cfg.frame_flips,
+                          placement_pca=cfg.encoder_frame == "pca")
+
+
 def _dist_env() -> tuple[int, int, int] | None:
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
         return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ.get("LOCAL_RANK", 0))
@@ -162,7 +173,7 @@ def main(args: Args) -> dict:
     from torch.utils.data import DataLoader, RandomSampler
     from tqdm import tqdm
 
-    from ms_imagine.dataset import ImagineDataset, TrainingSetError
+    from ms_imagine.dataset import TrainingSetError
 
     from .checkpoint import CheckpointError, check_config, load_checkpoint, save_checkpoint
     from .config import ConfigMismatchError, ImagineConfig
@@ -199,6 +210,8 @@ def main(args: Args) -> dict:
         overrides["encoder_frame"] = args.encoder_frame
         if args.encoder_frame == "none":  # raw xyz: no PCA frames to compute or to express the place target in
             overrides.update(dense_frames=False, place_frame="world")
+        elif args.encoder_frame == "vn":  # a learned frame: no PCA frames to compute
+            overrides.update(dense_frames=False, frame_flips=False, encoder_align=False)
     overrides.update(parse_set(args.set))
     cfg = config_or_usage_error(args.config, overrides)
 
@@ -222,11 +235,7 @@ def main(args: Args) -> dict:
 
     torch.manual_seed(args.seed + rank)
     try:
-        dataset = ImagineDataset(args.data, args.kind, cfg.num_points, cfg.voxel_size, augment=True,
-                                 center_place_target=cfg.center_place_target, sample_kinds=args.samples,
-                                 rotate_a=not (args.kind == "pick" and cfg.pick_gripper_canonical),
-                                 keep_min=cfg.augment_keep_min, place_frame=cfg.place_frame,
-                                 frame_flips=cfg.frame_flips)
+        dataset = training_dataset(cfg, args.data, args.kind, args.samples)
     except (TrainingSetError, FileNotFoundError) as e:  # not a training set, or no samples of this --kind
         raise UsageError(f"--data: {e}") from None
     summary = dataset.summary()
