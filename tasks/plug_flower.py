@@ -73,6 +73,7 @@ class PlugFlowerEnv(RealRobotTaskEnv):
     SHORT_NAME = "plug-flower"
     PAPER_ORDER = 8
     PAPER = {"imagine": {10: 93.3}, "stages": {"pick": 100.0, "place": 93.3}}  # place: of the picks
+    MODELS = "real_robot"
 
     INSTRUCTIONS = (
         "plug the flower into the mug",

@@ -76,11 +76,23 @@ def test_eval_flags_of_another_policy_are_refused():
     # a task without shipped models needs --checkpoint (MugTree-v1 declares no MODELS)
     assert_usage_error(run("eval", "-e", "MugTree-v1", "--policy", "pose"), "--checkpoint",
                        "no shipped --policy pose models for MugTree-v1")
-    assert_usage_error(run("eval", "-e", "all"), "--checkpoint", "MugTree-v1")
+    assert_usage_error(run("eval", "-e", "all", "--policy", "pose"), "--checkpoint", "MugTree-v1")
     # the shipped RLBench models are imagination models: not a pose baseline
     shipped = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints" / "rlbench"
     assert_usage_error(run("eval", "--policy", "pose", "--checkpoint", shipped, "-n", "1"),
                        "--policy pose needs 'pose'")
+
+
+def test_every_declared_model_folder_is_shipped():
+    """A task's MODELS names a folder of ms_imagine/checkpoints with both models, which load as its eval default."""
+    from ms_imagine.eval.run import CHECKPOINT_DIR, shipped_models
+    from ms_imagine.tasks.registry import task_class, task_ids
+
+    declared = {e: task_class(e).MODELS for e in task_ids() if task_class(e).MODELS}
+    assert {"rlbench", "real_robot", "pickpart"} <= set(declared.values())
+    for env_id, name in declared.items():
+        assert (CHECKPOINT_DIR / name / "pick.pt").is_file() and (CHECKPOINT_DIR / name / "place.pt").is_file(), name
+        assert shipped_models(env_id) == CHECKPOINT_DIR / name
 
 
 def test_unknown_env_id_names_the_choices():
