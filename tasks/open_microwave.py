@@ -82,6 +82,7 @@ class OpenMicrowaveEnv(ImagineTaskEnv):
     SHORT_NAME = "open-microwave"
     PAPER_ORDER = 11
     PAPER = {"imagine": {10: 69.33}, "expert": 90.66}
+    MODELS = "chairs_microwave"
     # no lift: the handle is held on its hinge; the place follows the hinge arc; the door is not attached to the hand
     EXEC_CONFIG = ExecConfig(lift_height=0.0, attach="none", place_motion="screw")
 

@@ -86,6 +86,7 @@ class StackThreeChairsEnv(ImagineTaskEnv):
     PAPER_ORDER = 10
     PAPER = {"imagine": {10: 48.05}, "expert": 88.0,
              "stages": {"cycle1_success": 70.66, "cycle2_success": 68.00}}  # the second: of the first's successes
+    MODELS = "chairs_microwave"
     # the hanging chair is carried 20 cm above the stack's top (mplib 0.1.1's attached box does not collide)
     EXEC_CONFIG = ExecConfig(carry_height=0.40, obstacle_radius=0.006)
 

@@ -89,7 +89,7 @@ def test_every_declared_model_folder_is_shipped():
     from ms_imagine.tasks.registry import task_class, task_ids
 
     declared = {e: task_class(e).MODELS for e in task_ids() if task_class(e).MODELS}
-    assert {"rlbench", "real_robot", "pickpart"} <= set(declared.values())
+    assert set(declared) == set(task_ids())  # so `ms-imagine eval -e all` runs without --checkpoint
     for env_id, name in declared.items():
         assert (CHECKPOINT_DIR / name / "pick.pt").is_file() and (CHECKPOINT_DIR / name / "place.pt").is_file(), name
         assert shipped_models(env_id) == CHECKPOINT_DIR / name

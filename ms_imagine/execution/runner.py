@@ -92,6 +92,11 @@ def _place_first_reachable(ex: KeyframeExecutor, preplace, place) -> None:
                 raise
 
 
+def _cycle_key(kind: str, k: int) -> str:
+    """A key-frame's name in cycle k (Keyframe.key): the kind in cycle 0, "pick_1", ... after it."""
+    return kind if k == 0 else f"{kind}_{k}"
+
+
 def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> ExecResult:
     """Run every cycle of the task on a reset env (see the module docstring). ``decide(k)`` returns (pick, preplace,
     place) for cycle k; preplace / place may be None where the cycle has no such key-frame. ``cfg``: default the
@@ -107,7 +112,7 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
         kinds = {kf.kind for kf in base.cycle_keyframes(k)}
         ex = KeyframeExecutor(env, cfg)
         failed = None
-        pick_key = "pick" if k == 0 else f"pick_{k}"
+        pick_key = _cycle_key("pick", k)
         held[pick_key] = False
         try:
             pick, preplace, place = decide(k)
@@ -126,7 +131,7 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
         if failed is not None and k:
             failed = f"{failed}_{k}"
         res = ex.result(failed)
-        steps.update({(kind if k == 0 else f"{kind}_{k}"): v for kind, v in res.keyframe_steps.items()})
+        steps.update({_cycle_key(kind, k): v for kind, v in res.keyframe_steps.items()})
         if failed is not None:
             break
     res.keyframe_steps = steps
