@@ -208,9 +208,10 @@ def _main_table(evals: list[Evaluation]) -> Optional[str]:
     return "\n".join(lines)
 
 
-def _held(ep: dict, key: str = "pick") -> Optional[bool]:
+def _held(ep: dict) -> Optional[bool]:
+    """Whether the first pick held the object; None for an episode recorded before grasps were."""
     h = ep.get("held_after_pick")
-    return None if h is None else bool(h.get(key, False))
+    return None if h is None else bool(h.get("pick", False))
 
 
 def _rate(k: int, n: int) -> str:
