@@ -42,11 +42,15 @@ class Args:
     """--policy imagine / pose: folder with pick.pt and / or place.pt, or the training folders pick/ and place/
     (default: the shipped models of the data's tasks); only the key-frames of the models it holds are scored"""
     demos: Optional[str] = None
-    """--policy match: the training set whose demos it registers to"""
+    """--policy match, or --refine demos: the training set whose demos it registers to"""
     flow_steps: Optional[int] = None
     """Euler steps per generation (default: the checkpoint's config)"""
-    refine: Literal["none", "icp"] = "none"
-    """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one"""
+    refine: Literal["none", "icp", "demos"] = "none"
+    """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one; demos
+    snaps each key-frame to the nearest of those registered from the demos of --demos"""
+    refine_metric: Literal["pose", "chamfer"] = "pose"
+    """--refine demos: the distance to the imagined key-frame (ms_imagine.policy.demo_refine): pose (centroid + 5 cm
+    per radian) or chamfer (blind to turns about an axis of symmetry)"""
     candidates: int = 1
     """generations per key-frame; the consensus one is scored"""
     limit: Optional[int] = None
@@ -57,38 +61,47 @@ class Args:
     """write per-sample errors and the summary here"""
 
 
-def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    from scipy.spatial import cKDTree
-
-    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)
-
-
 def pose_errors(T_pred: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> dict:
     """Errors between two rigid maps of the object ``points`` (n, 3): rotation (deg), centroid translation (cm),
     chamfer (mm)."""
     from ms_imagine.geometry import rotation_angle_deg
+    from ms_imagine.point_registration import chamfer_distance
 
     moved_p = points @ T_pred[:3, :3].T + T_pred[:3, 3]
     moved_t = points @ T_true[:3, :3].T + T_true[:3, 3]
     return dict(rot_deg=float(rotation_angle_deg(T_pred[:3, :3] @ T_true[:3, :3].T)),
                 trans_cm=100 * float(np.linalg.norm(moved_p.mean(0) - moved_t.mean(0))),
-                chamfer_mm=1000 * _chamfer(moved_p, moved_t))
+                chamfer_mm=1000 * chamfer_distance(moved_p, moved_t))
+
+
+def _uses_demos(args: Args) -> bool:
+    """Whether the policy registers to --demos; a flag that does not fit the policy is a UsageError."""
+    uses_demos = args.policy == "match" or args.refine == "demos"
+    if uses_demos and args.demos is None:
+        raise UsageError(f"{'--policy match' if args.policy == 'match' else '--refine demos'} needs --demos (the "
+                         f"training set it registers to)")
+    if args.demos is not None and not uses_demos:
+        raise UsageError(f"--demos is for --policy match or --refine demos; this is --policy {args.policy}")
+    if args.refine_metric != "pose" and args.refine != "demos":
+        raise UsageError(f"--refine-metric is for --refine demos; this is --refine {args.refine}")
+    if args.refine == "demos" and args.policy != "imagine":
+        raise UsageError(f"--refine demos is for --policy imagine; this is --policy {args.policy}")
+    return uses_demos
 
 
 def _policy(args: Args, env_ids: list[str]):
-    if args.policy == "match":
-        if args.demos is None:
-            raise UsageError("--policy match needs --demos (the training set it registers to)")
-        from ms_imagine.policy.match import MatchPolicy
+    from ms_imagine.eval.run import demo_policy, load_policy, model_folders
 
-        return MatchPolicy.from_training_set(input_file("--demos", args.demos))
-    from ms_imagine.eval.run import load_policy, model_folders
+    demos = demo_policy("--demos", args.demos) if _uses_demos(args) else None
+    if args.policy == "match":
+        return demos
 
     folders = set(model_folders(args.checkpoint, env_ids, args.policy).values())
     if len(folders) > 1:
         raise UsageError(f"--checkpoint: the tasks of --data {args.data} have different shipped models "
                          f"({', '.join(sorted(folders))}); pass --checkpoint, or data of one model's tasks")
-    return load_policy(folders.pop(), args.seed, args.flow_steps, args.refine, args.policy, required=False)
+    return load_policy(folders.pop(), args.seed, args.flow_steps, args.refine, args.policy, required=False,
+                       demos=demos, refine_metric=args.refine_metric)
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -122,6 +135,7 @@ def main(args: Args) -> int:
     at_least("--candidates", args.candidates, 1)
     at_least("--flow-steps", args.flow_steps, 1)
     at_least("--limit", args.limit, 1)
+    _uses_demos(args)
     if args.json is not None:
         output_file("--json", args.json)
     try:
@@ -161,7 +175,8 @@ def main(args: Args) -> int:
         from ms_imagine.eval.run import write_json
 
         write_json(args.json, dict(policy=args.policy, data=args.data, checkpoint=args.checkpoint, demos=args.demos,
-                                   summary=summary, criteria=criteria, samples=rows))
+                                   refine=args.refine, candidates=args.candidates, summary=summary, criteria=criteria,
+                                   samples=rows) | ({"refine_metric": args.refine_metric} if args.refine == "demos" else {}))
         print(f"wrote {args.json}")
     return 0
 

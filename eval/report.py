@@ -56,8 +56,10 @@ class Args:
     """exit 1 where a report block of this markdown file differs from what the results give"""
 
 
-POLICY_ORDER = ("imagine", "pose", "match", "expert")
-POLICY_NAMES = {"imagine": "Imagination Policy (ms-imagine)", "pose": "direct relative pose (ms-imagine)",
+POLICY_ORDER = ("imagine", "imagine+demos", "imagine+icp", "pose", "match", "expert")  # "+": eval --refine
+POLICY_NAMES = {"imagine": "Imagination Policy (ms-imagine)",
+                "imagine+demos": "Imagination Policy, refined by the demos (ms-imagine)",
+                "imagine+icp": "Imagination Policy, ICP-refined (ms-imagine)", "pose": "direct relative pose (ms-imagine)",
                 "match": "match policy (ms-imagine)", "expert": "key-frame expert (ms-imagine)"}
 
 
@@ -124,6 +126,9 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
                 continue
             for t in (data["tasks"] if "tasks" in data else [data]):
                 policy = str(t.get("policy") or data.get("policy"))
+                refine = t.get("refine") or data.get("refine") or "none"
+                if refine != "none":
+                    policy = f"{policy}+{refine}"
                 demos = None if policy == "expert" else (t.get("demos") or default_demos)
                 key = (name, policy, demos)
                 groups.setdefault(key, Evaluation(name, policy, demos)).tasks.append(t)

@@ -46,7 +46,7 @@ class Args:
     training-free baseline that registers the observed clouds to the demos of --data; pose: the direct relative-pose
     baseline of --checkpoint (`ms-imagine train --predicts pose`)"""
     data: Optional[str] = None
-    """--policy match: the training set (`ms-imagine demos convert`) whose demos it registers to"""
+    """--policy match, or --refine demos: the training set (`ms-imagine demos convert`) whose demos it registers to"""
     checkpoint: Optional[str] = None
     """folder holding the pick and place checkpoints (pick.pt / place.pt, or training folders pick/ and place/);
     default: each task's shipped models (its MODELS folder of ms_imagine/checkpoints; the pose baseline's is
@@ -61,8 +61,12 @@ class Args:
     """run r samples the flow with seed policy_seed + r"""
     flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
     """Euler steps per generation (default: the checkpoint's config; --steps is a deprecated alias)"""
-    refine: Literal["none", "icp"] = "none"
-    """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one"""
+    refine: Literal["none", "icp", "demos"] = "none"
+    """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one; demos
+    snaps each key-frame to the nearest of those registered from the demos of --data"""
+    refine_metric: Literal["pose", "chamfer"] = "pose"
+    """--refine demos: the distance to the imagined key-frame (ms_imagine.policy.demo_refine): pose (centroid + 5 cm
+    per radian) or chamfer (blind to turns about an axis of symmetry)"""
     reobserve: bool = False
     """render again after the grasp and plan the place from the object as held"""
     candidates: int = 8
@@ -139,16 +143,17 @@ def model_folders(checkpoint: Optional[str], env_ids: list[str], policy: str) ->
 
 
 def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine: str = "none",
-                policy: str = "imagine", required: bool = True):
+                policy: str = "imagine", required: bool = True, demos=None, refine_metric: str = "pose"):
     """The pick + place Policy of a checkpoint folder (not `required`: whichever of the two it holds); an unreadable
-    or mismatched checkpoint, or models of another --policy, is a UsageError."""
+    or mismatched checkpoint, or models of another --policy, is a UsageError. refine "demos": the Policy snapped to
+    the MatchPolicy ``demos`` (ms_imagine.policy.demo_refine)."""
     from ms_imagine.policy.checkpoint import CheckpointError
     from ms_imagine.policy.policy import Policy
 
     try:
         paths = checkpoint_paths(checkpoint, required=required)
         loaded = Policy.from_checkpoints(pick=paths.get("pick"), place=paths.get("place"), seed=seed, steps=steps,
-                                         refine=refine)
+                                         refine="none" if refine == "demos" else refine)
     except FileNotFoundError as e:
         raise UsageError(f"--checkpoint: {e}") from None
     except (CheckpointError, ValueError) as e:  # not a checkpoint, a pick model where the place one belongs, ...
@@ -160,7 +165,23 @@ def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine:
             other = next(k for k, v in POLICY_PREDICTS.items() if v == predicts)
             raise UsageError(f"--checkpoint: {info['path']} is a {other!r} model (it predicts {predicts!r}); "
                              f"--policy {policy} needs {want!r} models")
+    if refine == "demos":
+        from ms_imagine.policy.demo_refine import DemoRefinedPolicy
+
+        return DemoRefinedPolicy(loaded, demos, metric=refine_metric)
     return loaded
+
+
+def demo_policy(flag: str, path: str):
+    """The MatchPolicy of the training set at ``path`` (the --policy match baseline, and --refine demos); a missing
+    or unreadable file is a UsageError naming ``flag``."""
+    from ms_imagine.dataset import TrainingSetError
+    from ms_imagine.policy.match import MatchPolicy
+
+    try:
+        return MatchPolicy.from_training_set(input_file(flag, path))
+    except TrainingSetError as e:
+        raise UsageError(f"{flag}: {e}") from None
 
 
 def check_policy_covers(policy, env) -> list[str]:
@@ -265,6 +286,10 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
     images = image_root(args)
     out = dict(env_id=env_id, policy=args.policy, checkpoint=None, num_episodes=args.num_episodes,
                runs=args.runs, seed=args.seed, episodes=[], warnings=[])
+    if args.refine != "none":
+        out["refine"] = args.refine
+    if args.refine == "demos":
+        out["refine_metric"] = args.refine_metric
     interrupted = False
     try:
         for r in range(args.runs):
@@ -277,6 +302,8 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
             else:
                 policy = policies[r]
                 out["checkpoint"] = {k: v["path"] for k, v in policy.info.items()}
+                if args.refine == "demos":
+                    out["checkpoint"]["data"] = args.data
                 agent = ImagineAgent(policy, steps=args.flow_steps, reobserve=args.reobserve, candidates=args.candidates)
             if args.policy != "expert":
                 out["demos"] = policy_demos(policy, env_id)
@@ -376,11 +403,19 @@ def main(args: Args) -> int:
                         ("--candidates", args.candidates), ("--camera-size", args.camera_size),
                         ("--video-size", args.video_size), ("--video-every", args.video_every)):
         at_least(flag, value, 1)
-    for flag, given, allowed in (("--data", args.data is not None, ("match",)),
-                                 ("--checkpoint", args.checkpoint is not None, ("imagine", "pose")),
-                                 ("--refine", args.refine != "none", ("imagine", "pose"))):
+    for flag, given, allowed in (("--checkpoint", args.checkpoint is not None, ("imagine", "pose")),
+                                 ("--refine", args.refine != "none", ("imagine", "pose")),
+                                 ("--refine demos", args.refine == "demos", ("imagine",))):
         if given and args.policy not in allowed:
             raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
+    if args.refine_metric != "pose" and args.refine != "demos":
+        raise UsageError(f"--refine-metric is for --refine demos; this is --refine {args.refine}")
+    uses_demos = args.policy == "match" or args.refine == "demos"
+    if args.data is not None and not uses_demos:
+        raise UsageError(f"--data is for --policy match or --refine demos; this is --policy {args.policy}")
+    if uses_demos and args.data is None:
+        raise UsageError(f"{'--policy match' if args.policy == 'match' else '--refine demos'} needs --data (a training "
+                         f"set from `ms-imagine demos convert`)")
     env_ids = resolve_env_ids(args.env_id)
     folders = model_folders(args.checkpoint, env_ids, args.policy) if args.policy in ("imagine", "pose") else {}
     replaced = args.json is not None and Path(args.json).is_file()
@@ -390,19 +425,12 @@ def main(args: Args) -> int:
         if folder is not None:
             output_dir(flag, folder)
     policies: dict[str, list] = {}  # env id -> one policy per run
+    demos = demo_policy("--data", args.data) if uses_demos else None  # deterministic: one serves every run
     if args.policy == "match":
-        if args.data is None:
-            raise UsageError("--policy match needs --data (a training set from `ms-imagine demos convert`)")
-        from ms_imagine.dataset import TrainingSetError
-        from ms_imagine.policy.match import MatchPolicy
-
-        try:
-            match = [MatchPolicy.from_training_set(input_file("--data", args.data))] * args.runs
-        except TrainingSetError as e:
-            raise UsageError(f"--data: {e}") from None
-        policies = {e: match for e in env_ids}
-    loaded = {folder: [load_policy(folder, args.policy_seed + r, args.flow_steps, args.refine, args.policy)
-                       for r in range(args.runs)] for folder in dict.fromkeys(folders.values())}
+        policies = {e: [demos] * args.runs for e in env_ids}
+    loaded = {folder: [load_policy(folder, args.policy_seed + r, args.flow_steps, args.refine, args.policy,
+                                   demos=demos, refine_metric=args.refine_metric) for r in range(args.runs)]
+              for folder in dict.fromkeys(folders.values())}
     policies.update({e: loaded[folder] for e, folder in folders.items()})
     results = []
     for env_id in env_ids:

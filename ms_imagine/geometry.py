@@ -118,6 +118,7 @@ def compose(*Ts: torch.Tensor) -> torch.Tensor:
 
 
 @_numpy_in_numpy_out
+@_numpy_in_numpy_out
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply (..., 4, 4) to the xyz of (..., N, C) points; columns after xyz (colours) pass through."""
     xyz = points[..., :3] @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Prepared", "Fit", "prepare", "register", "fit_share", "start_rotations"]
+__all__ = ["Prepared", "Fit", "prepare", "register", "fit_share", "start_rotations", "chamfer_distance"]
 
 
 @dataclass(frozen=True)
@@ -129,3 +129,11 @@ def register(source: Prepared, target: Prepared, *, inlier_dist: float = 0.005, 
         if best is None or (fit, -rmse) > (best.fit, -best.rmse):
             best = Fit(T, fit, rmse)
     return best
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """The symmetric chamfer distance (m) of two (n, 3) point sets: the mean of the two mean nearest-neighbour
+    distances (a spin of a body of revolution about its axis costs nothing)."""
+    from scipy.spatial import cKDTree
+
+    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)

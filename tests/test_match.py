@@ -135,3 +135,123 @@ def test_eval_poses_scores_the_match_policy_on_its_own_demos_near_zero(phone_tra
     assert {r["kind"] for r in data["samples"]} == {"pick", "preplace", "place"}
     for r in data["samples"]:
         assert r["rot_deg"] < 1.0 and r["trans_cm"] < 0.2 and r["chamfer_mm"] < 2.0, r
+
+
+def _imagination(kind, motion, fit=1.0, pose=None):
+    from ms_imagine.policy.policy import Imagination
+
+    z = np.zeros((4, 3))
+    return Imagination(kind, motion if pose is None else pose, motion, z, z, z, z, np.eye(4), np.eye(4), 0.0, 0.0, 0,
+                       "", extra={"fit": fit})
+
+
+def _turn(axis: str, deg: float, shift=(0.0, 0.0, 0.0)) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rotation.from_euler(axis, deg, degrees=True).as_matrix(), shift
+    return T
+
+
+def _demo_refined(imagined, demo_candidates, fit_margin=0.15, metric="pose"):
+    """A DemoRefinedPolicy over stubs: the imagination returns `imagined`, the demos `demo_candidates` (best fit
+    first, as MatchPolicy ranks them)."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from ms_imagine.policy.demo_refine import DemoRefinedPolicy
+
+    def ranked(*a, **k):
+        best, *rest = [_imagination(c.kind, c.motion, c.extra["fit"], c.pose) for c in demo_candidates]
+        best.extra["alternatives"] = rest
+        return best
+
+    policy = SimpleNamespace(info={}, kinds=("pick", "place"), gripper={"points": _l_shape(300)},
+                             tcp_in_gripper=torch.eye(4, dtype=torch.float64),
+                             predict_place=lambda *a, **k: imagined, predict_pick=lambda *a, **k: imagined)
+    demos = SimpleNamespace(demos=demo_candidates, tcp_in_gripper=np.eye(4), predict_place=ranked, predict_pick=ranked)
+    return DemoRefinedPolicy(policy, demos, fit_margin=fit_margin, metric=metric)
+
+
+def test_demo_refinement_takes_the_demo_nearest_the_imagination_among_the_well_fitting_ones():
+    """A flipped registration that fits slightly better loses to the one the imagination agrees with; one that fits
+    far worse is not a candidate, however near; the others follow as alternatives, nearest first."""
+    P_b = np.concatenate([_l_shape(400), np.zeros((400, 3))], 1)
+    right = _turn("z", 0, (0.10, 0.0, 0.0))
+    imagined = _imagination("place", _turn("z", 4, (0.108, 0.0, 0.0)))  # centimetres and degrees off
+    flipped = _imagination("place", _turn("z", 180, (0.10, 0.0, 0.0)), fit=0.97)
+    good = _imagination("place", right, fit=0.90)
+    poor = _imagination("place", _turn("z", 4, (0.108, 0.0, 0.0)), fit=0.5)  # the imagination itself, badly fitted
+    policy = _demo_refined(imagined, [flipped, good, poor])
+    out = policy.predict_place(P_b, P_b, "put it there", np.eye(4), stage="place")
+    np.testing.assert_allclose(out.motion, right)
+    assert [a.extra["fit"] for a in out.extra["alternatives"]] == [0.97]
+    assert out.extra["imagined"] is imagined and 0 < out.extra["snap_mm"] < 20
+    strict = _demo_refined(imagined, [flipped, good, poor], fit_margin=0.0)
+    assert strict.predict_place(P_b, P_b, "put it there", np.eye(4)).extra["fit"] == 0.97
+
+
+def test_demo_refinement_by_chamfer_ignores_a_spin_about_an_axis_of_symmetry():
+    """metric "chamfer": on a cylinder a demo spun about its axis is as near as an unspun one (the nearer in
+    translation wins), where the pose metric counts the spin."""
+    import trimesh
+
+    cyl, _ = trimesh.sample.sample_surface(trimesh.creation.cylinder(0.03, 0.2, sections=64), 600, seed=3)
+    P_b = np.concatenate([cyl, np.zeros_like(cyl)], 1)
+    imagined = _imagination("place", _turn("z", 0, (0.0, 0.0, 0.05)))
+    spun = _imagination("place", _turn("z", 90, (0.0, 0.0, 0.051)), fit=0.95)
+    shifted = _imagination("place", _turn("z", 0, (0.0, 0.0, 0.06)), fit=0.95)
+    out = _demo_refined(imagined, [shifted, spun], metric="chamfer").predict_place(P_b, P_b, "", np.eye(4))
+    np.testing.assert_allclose(out.motion, spun.motion)
+    out = _demo_refined(imagined, [shifted, spun]).predict_place(P_b, P_b, "", np.eye(4))
+    np.testing.assert_allclose(out.motion, shifted.motion)
+
+
+def test_demo_refinement_by_pose_sees_a_quarter_turn_of_a_blade_about_its_length():
+    """A knife-like blade (20 x 2 x 0.2 cm): a demo that puts it a quarter-turn about its length from the imagined
+    pose is millimetres away in chamfer distance and 8 cm on the pose metric, which prefers one 2 cm off."""
+    import trimesh
+
+    blade, _ = trimesh.sample.sample_surface(trimesh.creation.box(extents=[0.2, 0.02, 0.002]), 800, seed=4)
+    P_b = np.concatenate([blade, np.zeros_like(blade)], 1)
+    imagined = _imagination("place", _turn("x", 0, (0.0, 0.0, 0.1)))
+    turned = _imagination("place", _turn("x", 90, (0.0, 0.0, 0.1)), fit=0.95)
+    off = _imagination("place", _turn("x", 0, (0.0, 0.0, 0.12)), fit=0.95)
+    assert _demo_refined(imagined, [off, turned], metric="chamfer").predict_place(
+        P_b, P_b, "", np.eye(4)).motion[1, 1] < 0.5  # the chamfer takes the turned blade
+    np.testing.assert_allclose(_demo_refined(imagined, [off, turned]).predict_place(P_b, P_b, "", np.eye(4)).motion,
+                               off.motion)
+
+
+def test_eval_refine_demos_needs_the_demos(tmp_path):
+    from ms_imagine.eval import poses as E
+    from ms_imagine.eval import run as R
+    from ms_imagine.usage import UsageError
+
+    with pytest.raises(UsageError, match="--refine demos needs --data"):
+        R.main(R.Args(env_id="PhoneOnBase-v1", refine="demos", num_episodes=1, quiet=True))
+    with pytest.raises(UsageError, match="--data is for --policy match or --refine demos"):
+        R.main(R.Args(env_id="PhoneOnBase-v1", data=str(tmp_path / "x.h5"), num_episodes=1, quiet=True))
+    with pytest.raises(UsageError, match="--refine demos is for --policy imagine"):
+        R.main(R.Args(env_id="PhoneOnBase-v1", policy="pose", refine="demos", data="x.h5", quiet=True))
+    with pytest.raises(UsageError, match="--refine demos needs --demos"):
+        E.main(E.Args(data=str(tmp_path / "x.h5"), refine="demos"))
+    with pytest.raises(UsageError, match="--refine-metric is for --refine demos"):
+        R.main(R.Args(env_id="PhoneOnBase-v1", refine_metric="chamfer", quiet=True))
+
+
+def test_the_match_policy_keeps_the_most_recently_used_observed_clouds(monkeypatch):
+    """Observed clouds are prepared once and kept while used (an evaluation's runs replay the same episodes); past
+    the bound the least recently used one goes, with its fits."""
+    from ms_imagine.policy.match import MatchPolicy
+    from ms_imagine.point_registration import Fit
+
+    policy = MatchPolicy.__new__(MatchPolicy)
+    policy.voxel, policy._observed, policy._fits = 0.004, {}, {}
+    monkeypatch.setattr(MatchPolicy, "_KEEP_OBSERVED", 2)
+    clouds = [_l_shape(200) + i for i in range(3)]
+    k0, k1 = policy._prepare_observed(clouds[0]), policy._prepare_observed(clouds[1])
+    policy._fits = {("demo", k0): Fit(np.eye(4), 1.0, 0.0), ("demo", k1): Fit(np.eye(4), 1.0, 0.0)}
+    prepared = policy._observed[k0]
+    assert policy._prepare_observed(clouds[0]) == k0 and policy._observed[k0] is prepared  # reused, now the newest
+    k2 = policy._prepare_observed(clouds[2])
+    assert list(policy._observed) == [k0, k2] and list(policy._fits) == [("demo", k0)]

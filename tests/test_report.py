@@ -117,3 +117,18 @@ def test_demo_counts_come_from_the_data_summary_and_older_summaries_give_their_m
     assert demos_of_task({"episodes_per_env": counts}, "C-v1") is None
     old = {"env_ids": {"A-v1": 20, "B-v1": 20}, "episodes": 20}  # a checkpoint from before episodes_per_env
     assert demos_of_task(old, "A-v1") == 10 and demos_of_task(old, "C-v1") is None and demos_of_task(None, "A-v1") is None
+
+
+def test_a_refined_evaluation_is_its_own_row(tmp_path):
+    """An evaluation with `--refine` is another policy in the tables, not merged with the unrefined one."""
+    root = tmp_path / "results"
+    for name, refine in (("imagine_10", None), ("imagine_demos_10", "demos")):
+        (root / name).mkdir(parents=True)
+        task = _task("PhoneOnBase-v1", [dict(success=True)] * (3 if refine else 1) + [dict()])
+        if refine:
+            task["refine"] = refine
+        (root / name / "PhoneOnBase-v1.json").write_text(json.dumps(task))
+    evals, _ = load_results([str(root)])
+    assert [(e.name, e.policy) for e in evals] == [("imagine_10", "imagine"), ("imagine_demos_10", "imagine+demos")]
+    main = tables(evals, {})["main"]
+    assert "| Imagination Policy, refined by the demos (ms-imagine) | 10 | 75.0" in main

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ms_imagine.dataset import Sample, conditioning_text, episodes_per_env, read_training_set
-from ms_imagine.geometry import invert_transform, pick_action, place_action
+from ms_imagine.geometry import invert_transform, pick_action, place_action, transform_points
 from ms_imagine.point_registration import Fit, Prepared, prepare, register
 
 from .policy import Imagination
@@ -43,10 +43,6 @@ class _Demo:
 def _key(cloud) -> str:
     xyz = np.ascontiguousarray(np.asarray(cloud, dtype=np.float64)[:, :3])
     return hashlib.sha1(xyz.tobytes()).hexdigest()
-
-
-def _transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    return xyz @ T[:3, :3].T + T[:3, 3]
 
 
 class MatchPolicy:
@@ -84,13 +80,19 @@ class MatchPolicy:
         return sorted({d.text for d in self.demos if d.sample.kind in kinds})
 
     # ------------------------------------------------------------------------------------------------------------
+    _KEEP_OBSERVED = 256  # observed clouds (and their fits) kept: an evaluation's runs replay the same episodes
+
     def _prepare_observed(self, cloud) -> str:
-        """An observed cloud is prepared once (an episode's pick, preplace and place see the same ones); its key."""
+        """An observed cloud is prepared once (an episode's pick, preplace and place see the same ones, and so do the
+        runs of an evaluation that replay its seeds); its key."""
         key = _key(cloud)
-        if key not in self._observed:
-            if len(self._observed) > 8:  # a new episode: forget the old ones
-                self._observed.clear()
-                self._fits.clear()
+        if key in self._observed:
+            self._observed[key] = self._observed.pop(key)  # most recently used last
+        else:
+            if len(self._observed) >= self._KEEP_OBSERVED:  # forget the least recently used and its fits
+                old = next(iter(self._observed))
+                del self._observed[old]
+                self._fits = {k: f for k, f in self._fits.items() if k[1] != old}
             self._observed[key] = prepare(np.asarray(cloud, dtype=np.float64)[:, :3], self.voxel)
         return key
 
@@ -142,7 +144,7 @@ class MatchPolicy:
             T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
             grasp_frame = pick_action(T_b)
             pose = grasp_frame @ self.tcp_in_gripper
-            world = _transform(grasp_frame, s.pab.astype(np.float64))
+            world = transform_points(grasp_frame, s.pab.astype(np.float64))
             held = np.concatenate([world[: len(s.pa)], s.pa[:, 3:]], 1)  # the demo's gripper, at the grasp
             ims.append(Imagination("pick", pose, np.eye(4), s.pab.astype(np.float64), world, held, pb, np.eye(4), T_b,
                                    0.0, fb.rmse, 0, text,
@@ -171,7 +173,7 @@ class MatchPolicy:
             T_a = s.Ta.astype(np.float64) @ invert_transform(fa.T)
             T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
             motion = place_action(T_a, T_b)
-            world = _transform(invert_transform(T_a), s.pab.astype(np.float64))
+            world = transform_points(invert_transform(T_a), s.pab.astype(np.float64))
             ims.append(Imagination(stage, motion @ tcp, motion, s.pab.astype(np.float64), world, pa, pb, T_a, T_b,
                                    fa.rmse, fb.rmse, 0, text,
                                    extra={"fit": min(fa.fit, fb.fit), "fit_a": fa.fit, "fit_b": fb.fit,

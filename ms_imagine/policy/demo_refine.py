@@ -1,0 +1,104 @@
+"""The Imagination Policy refined by the demos: each imagined key-frame snapped to the nearest demo-registered one.
+
+    policy = DemoRefinedPolicy(Policy.from_checkpoints(pick=..., place=...), MatchPolicy.from_training_set("six_10.h5"))
+    grasp = policy.predict_pick(P_b, "pick up the phone")            # the same calls as Policy
+
+Registration to the demos (ms_imagine.policy.match) is millimetre-precise where it finds the right fit, but on a
+near-symmetric placement (the power supply) a flipped fit can score almost as well as the right one; the imagined
+key-frame is centimetres off, but it knows which way round the goal is. So each key-frame takes every demo
+candidate whose registration fit is within ``fit_margin`` of the best one, and returns the one whose action is
+nearest the imagination's. ``metric`` "pose" (the default) measures it on the moved object (pick: the gripper at
+the grasp) as the distance of its centroids plus 5 cm per radian of the rotation between the two; "chamfer" as
+the chamfer distance of the two moved clouds, which a spin about an axis of symmetry does not change, but neither
+does a quarter-turn of a flat blade about its length (the knife). The other candidates of the pool follow,
+nearest first, as alternatives; the imagination is kept in extra["imagined"].
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ms_imagine.geometry import invert_transform, rotation_angle_deg, transform_points
+from ms_imagine.point_registration import chamfer_distance
+
+from .match import MatchPolicy
+from .policy import Imagination, Policy
+
+__all__ = ["DemoRefinedPolicy"]
+
+_MAX_POINTS = 512  # points per cloud in the chamfer distance: millimetres do not need more
+METRICS = ("pose", "chamfer")
+METRES_PER_RADIAN = 0.05  # as the Policy's consensus ranking
+
+
+def _distance(metric: str, A: np.ndarray, B: np.ndarray, xyz: np.ndarray) -> float:
+    """How far apart two rigid maps put the points ``xyz`` (m): see the module docstring."""
+    a, b = transform_points(A, xyz), transform_points(B, xyz)
+    if metric == "chamfer":
+        return chamfer_distance(a, b)
+    turn = np.radians(float(rotation_angle_deg(A[:3, :3] @ B[:3, :3].T)))
+    return float(np.linalg.norm(a.mean(0) - b.mean(0))) + METRES_PER_RADIAN * turn
+
+
+class DemoRefinedPolicy:
+    """An Imagination Policy whose key-frames are snapped to the demos' (see the module docstring)."""
+
+    def __init__(self, policy: Policy, demos: MatchPolicy, *, fit_margin: float = 0.15, metric: str = "pose") -> None:
+        if not 0.0 <= fit_margin <= 1.0:
+            raise ValueError(f"fit_margin={fit_margin}: must be in [0, 1]")
+        if metric not in METRICS:
+            raise ValueError(f"metric={metric!r}: must be one of {', '.join(METRICS)}")
+        self.policy, self.demos, self.fit_margin, self.metric = policy, demos, fit_margin, metric
+        self.info = policy.info
+        self.tcp_in_gripper = demos.tcp_in_gripper  # the returned poses are the demos' grasps
+        rows = np.random.default_rng(0).permutation(len(policy.gripper["points"]))[:_MAX_POINTS] \
+            if policy.gripper is not None else None
+        self._gripper = None if rows is None else np.asarray(policy.gripper["points"], dtype=np.float64)[rows, :3]
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        return self.policy.kinds
+
+    def instructions(self, kind: str) -> list[str]:
+        return self.policy.instructions(kind)
+
+    def _pool(self, best: Imagination) -> list[Imagination]:
+        ranked = [best, *best.extra.pop("alternatives")]
+        return [d for d in ranked if d.extra["fit"] >= ranked[0].extra["fit"] - self.fit_margin]
+
+    def _snapped(self, imagined: Imagination, pool: list[Imagination], distance, t0: float) -> Imagination:
+        order = sorted(pool, key=distance)
+        best = order[0]
+        best.extra.update(alternatives=order[1:], imagined=imagined, snap_mm=1000 * distance(best))
+        best.seconds = imagined.seconds + time.perf_counter() - t0
+        return best
+
+    def predict_pick(self, P_b, instruction: str, *, steps: int | None = None, stage: str = "pick",
+                     candidates: int = 1) -> Imagination:
+        imagined = self.policy.predict_pick(P_b, instruction, steps=steps, stage=stage, candidates=candidates)
+        t0 = time.perf_counter()
+        pool = self._pool(self.demos.predict_pick(P_b, instruction, stage=stage, candidates=len(self.demos.demos)))
+        grasp = imagined.pose @ invert_transform(self.policy.tcp_in_gripper.numpy())
+        demo_tcp = invert_transform(self.demos.tcp_in_gripper)
+
+        def distance(d: Imagination) -> float:
+            return _distance(self.metric, d.pose @ demo_tcp, grasp, self._gripper)
+
+        return self._snapped(imagined, pool, distance, t0)
+
+    def predict_place(self, P_a, P_b, instruction: str, current_tcp_pose, *, stage: str = "place",
+                      steps: int | None = None, candidates: int = 1) -> Imagination:
+        imagined = self.policy.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage, steps=steps,
+                                             candidates=candidates)
+        t0 = time.perf_counter()
+        pool = self._pool(self.demos.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage,
+                                                   candidates=len(self.demos.demos)))
+        xyz = np.asarray(P_b, dtype=np.float64)[:, :3]
+        xyz = xyz[np.random.default_rng(0).permutation(len(xyz))[:_MAX_POINTS]]
+
+        def distance(d: Imagination) -> float:
+            return _distance(self.metric, d.motion, imagined.motion, xyz)
+
+        return self._snapped(imagined, pool, distance, t0)
