@@ -28,7 +28,8 @@ def test_readme_flow_runs_as_written(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     flow = tmp_path / "runs" / "flow"
     assert (flow / "ckpt" / "pick" / "model.pt").is_file() and (flow / "ckpt" / "place" / "metrics.jsonl").is_file()
-    for name, policy in (("imagine.json", "imagine"), ("match.json", "match")):
+    for name, policy in (("imagine.json", "imagine"), ("refined.json", "imagine"), ("match.json", "match")):
         data = json.loads((flow / name).read_text())
         assert data["policy"] == policy and len(data["episodes"]) == 1
+    assert json.loads((flow / "refined.json").read_text())["refine"] == "demos"
     assert "success_once" in out.stdout

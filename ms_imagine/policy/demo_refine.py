@@ -33,6 +33,12 @@ METRICS = ("pose", "chamfer")
 METRES_PER_RADIAN = 0.05  # as the Policy's consensus ranking
 
 
+def _subsample(points) -> np.ndarray:
+    """At most _MAX_POINTS of the xyz of ``points``, the same ones on every call."""
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    return xyz[np.random.default_rng(0).permutation(len(xyz))[:_MAX_POINTS]]
+
+
 def _distance(metric: str, A: np.ndarray, B: np.ndarray, xyz: np.ndarray) -> float:
     """How far apart two rigid maps put the points ``xyz`` (m): see the module docstring."""
     a, b = transform_points(A, xyz), transform_points(B, xyz)
@@ -53,9 +59,7 @@ class DemoRefinedPolicy:
         self.policy, self.demos, self.fit_margin, self.metric = policy, demos, fit_margin, metric
         self.info = policy.info
         self.tcp_in_gripper = demos.tcp_in_gripper  # the returned poses are the demos' grasps
-        rows = np.random.default_rng(0).permutation(len(policy.gripper["points"]))[:_MAX_POINTS] \
-            if policy.gripper is not None else None
-        self._gripper = None if rows is None else np.asarray(policy.gripper["points"], dtype=np.float64)[rows, :3]
+        self._gripper = None if policy.gripper is None else _subsample(policy.gripper["points"])
 
     @property
     def kinds(self) -> tuple[str, ...]:
@@ -95,8 +99,7 @@ class DemoRefinedPolicy:
         t0 = time.perf_counter()
         pool = self._pool(self.demos.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage,
                                                    candidates=len(self.demos.demos)))
-        xyz = np.asarray(P_b, dtype=np.float64)[:, :3]
-        xyz = xyz[np.random.default_rng(0).permutation(len(xyz))[:_MAX_POINTS]]
+        xyz = _subsample(P_b)
 
         def distance(d: Imagination) -> float:
             return _distance(self.metric, d.motion, imagined.motion, xyz)
