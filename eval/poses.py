@@ -75,18 +75,9 @@ def pose_errors(T_pred: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> d
 
 
 def _uses_demos(args: Args) -> bool:
-    """Whether the policy registers to --demos; a flag that does not fit the policy is a UsageError."""
-    uses_demos = args.policy == "match" or args.refine == "demos"
-    if uses_demos and args.demos is None:
-        raise UsageError(f"{'--policy match' if args.policy == 'match' else '--refine demos'} needs --demos (the "
-                         f"training set it registers to)")
-    if args.demos is not None and not uses_demos:
-        raise UsageError(f"--demos is for --policy match or --refine demos; this is --policy {args.policy}")
-    if args.refine_metric != "pose" and args.refine != "demos":
-        raise UsageError(f"--refine-metric is for --refine demos; this is --refine {args.refine}")
-    if args.refine == "demos" and args.policy != "imagine":
-        raise UsageError(f"--refine demos is for --policy imagine; this is --policy {args.policy}")
-    return uses_demos
+    from ms_imagine.eval.run import uses_demo_set
+
+    return uses_demo_set(args.policy, args.refine, args.refine_metric, "--demos", args.demos)
 
 
 def _policy(args: Args, env_ids: list[str]):

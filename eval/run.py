@@ -172,6 +172,22 @@ def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine:
     return loaded
 
 
+def uses_demo_set(policy: str, refine: str, refine_metric: str, flag: str, path: Optional[str]) -> bool:
+    """Whether the policy registers to the demo set of ``flag`` (--policy match, --refine demos); a demo-set flag
+    that does not fit the policy, or a missing one, is a UsageError (eval's --data, eval-poses' --demos)."""
+    if refine_metric != "pose" and refine != "demos":
+        raise UsageError(f"--refine-metric is for --refine demos; this is --refine {refine}")
+    if refine == "demos" and policy != "imagine":
+        raise UsageError(f"--refine demos is for --policy imagine; this is --policy {policy}")
+    uses = policy == "match" or refine == "demos"
+    if path is not None and not uses:
+        raise UsageError(f"{flag} is for --policy match or --refine demos; this is --policy {policy}")
+    if uses and path is None:
+        raise UsageError(f"{'--policy match' if policy == 'match' else '--refine demos'} needs {flag} (a training "
+                         f"set from `ms-imagine demos convert`)")
+    return uses
+
+
 def demo_policy(flag: str, path: str):
     """The MatchPolicy of the training set at ``path`` (the --policy match baseline, and --refine demos); a missing
     or unreadable file is a UsageError naming ``flag``."""
@@ -404,18 +420,10 @@ def main(args: Args) -> int:
                         ("--video-size", args.video_size), ("--video-every", args.video_every)):
         at_least(flag, value, 1)
     for flag, given, allowed in (("--checkpoint", args.checkpoint is not None, ("imagine", "pose")),
-                                 ("--refine", args.refine != "none", ("imagine", "pose")),
-                                 ("--refine demos", args.refine == "demos", ("imagine",))):
+                                 ("--refine", args.refine != "none", ("imagine", "pose"))):
         if given and args.policy not in allowed:
             raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
-    if args.refine_metric != "pose" and args.refine != "demos":
-        raise UsageError(f"--refine-metric is for --refine demos; this is --refine {args.refine}")
-    uses_demos = args.policy == "match" or args.refine == "demos"
-    if args.data is not None and not uses_demos:
-        raise UsageError(f"--data is for --policy match or --refine demos; this is --policy {args.policy}")
-    if uses_demos and args.data is None:
-        raise UsageError(f"{'--policy match' if args.policy == 'match' else '--refine demos'} needs --data (a training "
-                         f"set from `ms-imagine demos convert`)")
+    uses_demos = uses_demo_set(args.policy, args.refine, args.refine_metric, "--data", args.data)
     env_ids = resolve_env_ids(args.env_id)
     folders = model_folders(args.checkpoint, env_ids, args.policy) if args.policy in ("imagine", "pose") else {}
     replaced = args.json is not None and Path(args.json).is_file()
