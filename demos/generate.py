@@ -34,7 +34,7 @@ from typing import Annotated, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.usage import INTERRUPTED, UsageError, at_least, output_dir, run
+from ms_imagine.usage import INTERRUPTED, UsageError, at_least, catch_interrupts, output_dir, raise_if_interrupted, run
 
 SOURCE_TYPE = "motionplanning"
 SOURCE_DESC = "ms-imagine key-frame expert: ground-truth key-frame poses executed with mplib (ms_imagine.execution)"
@@ -165,10 +165,12 @@ def _record(env_id: str, seeds: list[int], want: int, out_dir: str, traj_name: s
     logged = StepLog(rec)
     starts = CycleStarts(env.unwrapped)
     kept, failed, failures, interrupted = 0, 0, {}, False
+    catch_interrupts()  # also in a worker process
     bar = tqdm(total=want, desc=f"{env_id} [{position}]", position=position, dynamic_ncols=True, disable=quiet)
     t0 = time.time()
     try:
         for seed in seeds:
+            raise_if_interrupted()  # one swallowed by the last reset's scene teardown (usage.catch_interrupts)
             if kept >= want or failed > max_failures:
                 break
             starts.clear()

@@ -29,7 +29,8 @@ from typing import Annotated, Literal, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.usage import INTERRUPTED, UsageError, at_least, input_file, output_dir, output_file
+from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, input_file, output_dir, output_file,
+                              raise_if_interrupted)
 
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; evaluation seeds start here
 SETTLE_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
@@ -250,6 +251,7 @@ def _stage_metrics(info: dict) -> dict:
 def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional[Path]) -> dict:
     t0 = time.time()
     log.reset(seed=seed)
+    raise_if_interrupted()  # a Ctrl-C during the reset's scene teardown is swallowed there (usage.catch_interrupts)
     error, failed_stage, result = None, None, None
     try:
         result = agent.run_episode(log)

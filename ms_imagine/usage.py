@@ -11,19 +11,45 @@
 
 A command raises :class:`UsageError` for a user mistake (a bad number, a missing or unreadable input, an output
 location that cannot be written); ``run`` (and the ``ms-imagine`` dispatcher) prints ``error: <message>`` and returns
-2. Any other exception is a bug and keeps its traceback.
+2. Any other exception is a bug and keeps its traceback. A long loop calls :func:`raise_if_interrupted` once per
+episode: a Ctrl-C whose KeyboardInterrupt a finaliser swallowed is raised there.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Callable, Optional
 
-__all__ = ["UsageError", "INTERRUPTED", "at_least", "input_file", "output_file", "output_dir", "run", "cli_args"]
+__all__ = ["UsageError", "INTERRUPTED", "at_least", "input_file", "output_file", "output_dir", "run", "cli_args",
+           "catch_interrupts", "raise_if_interrupted"]
 
 INTERRUPTED = 130  # the shell's exit status for SIGINT
+
+
+_interrupted = threading.Event()
+
+
+def _on_sigint(signum, frame):
+    _interrupted.set()
+    raise KeyboardInterrupt
+
+
+def catch_interrupts() -> None:
+    """Make Ctrl-C impossible to lose in this process (main thread; where SIGINT is not ignored): it is recorded
+    before its KeyboardInterrupt is raised. Python drops an exception raised inside a finaliser, and SAPIEN's
+    Scene.__del__ runs on every reconfiguring reset, so without the record a Ctrl-C landing there does nothing."""
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)
+
+
+def raise_if_interrupted() -> None:
+    """Raise KeyboardInterrupt if Ctrl-C was pressed (see catch_interrupts), even where its own was swallowed."""
+    if _interrupted.is_set():
+        raise KeyboardInterrupt
 
 
 class UsageError(Exception):
@@ -87,6 +113,7 @@ def run(args_cls, main: Callable, argv: Optional[list[str]] = None, prog: Option
     """Parse ``args_cls`` (tyro), call ``main(args)``; an int result is the exit status (anything else: 0). A
     UsageError is one line on stderr and status 2; Ctrl-C that ``main`` did not handle is status 130."""
     args = cli_args(args_cls, argv, prog)
+    catch_interrupts()
     try:
         result = main(args)
     except UsageError as e:

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -198,14 +199,55 @@ def test_generate_keeps_the_demos_finished_before_ctrl_c_and_never_overwrites_si
 
 def test_interrupted_eval_keeps_its_episodes_and_exits_130(tmp_path):
     js = tmp_path / "r.json"
-    proc = subprocess.Popen([CLI, "eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "-n", "20", "--quiet",
-                             "--json", str(js)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_default_sigint)
-    time.sleep(15)  # start-up and an episode or two
-    _, err = _stop(proc)
-    assert proc.returncode == 130, err
+    proc = subprocess.Popen([CLI, "eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "-n", "20", "--json", str(js)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
+    err: list[str] = []
+    first_done = threading.Event()
+
+    def read_progress():  # the progress bar (stderr) counts finished episodes: interrupt after the first
+        for ch in iter(lambda: proc.stderr.read(1), ""):
+            err.append(ch)
+            if "| 1/20" in "".join(err[-40:]):
+                first_done.set()
+
+    reader = threading.Thread(target=read_progress, daemon=True)
+    reader.start()
+    try:
+        assert first_done.wait(timeout=240), "no episode finished in 240 s: " + "".join(err)[-2000:]
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=10)
+    assert proc.returncode == 130, "".join(err)[-2000:]
     data = json.loads(js.read_text())
-    assert data["interrupted"] and len(data["episodes"]) < 20
+    assert data["interrupted"] and 1 <= len(data["episodes"]) < 20
+
+
+def test_a_ctrl_c_swallowed_by_a_finaliser_is_raised_at_the_next_check():
+    # Python drops an exception raised in __del__ (SAPIEN's Scene.__del__ runs on every reconfiguring reset)
+    script = """if True:
+        import gc, os, signal, sys, time
+        from ms_imagine.usage import catch_interrupts, raise_if_interrupted
+        catch_interrupts()
+        class Scene:
+            def __del__(self):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.2)  # the handler runs here, inside the finaliser
+        Scene()
+        gc.collect()
+        print("survived the finaliser", flush=True)
+        try:
+            raise_if_interrupted()
+        except KeyboardInterrupt:
+            sys.exit(130)
+    """
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                         preexec_fn=_default_sigint)
+    assert "survived the finaliser" in out.stdout and "Exception ignored" in out.stderr, out.stderr
+    assert out.returncode == 130, out.stderr
 
 
 # ---------------------------------------------------------------------------------------------------- names, help
