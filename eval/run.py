@@ -271,6 +271,9 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
     if result is not None:  # the step at which each key-frame (of each cycle: "pick_1", ...) was reached
         ep["keyframe_steps"] = {k: int(v) for k, v in result.exec.keyframe_steps.items()}
         ep["held_after_pick"] = {k: bool(v) for k, v in result.exec.held_after_pick.items()}
+        # the ground truth a policy planning from the first observation does not see (ExecResult.grasp_shift)
+        ep["grasp_shift"] = {k: {"mm": round(mm, 3), "deg": round(deg, 3)}
+                             for k, (mm, deg) in result.exec.grasp_shift.items()}
     if image_path is not None and result is not None and result.imaginations:
         from ms_imagine.eval.plots import imagination_png
 

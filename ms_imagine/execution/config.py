@@ -107,6 +107,9 @@ class ExecResult:
     held_after_pick: dict = field(default_factory=dict)
     """whether the moved object was in the hand after each pick stage ran (False where the pick could not be planned),
     named by ``Keyframe.key``: the paper's pick completions (and the microwave's grasp)"""
+    grasp_shift: dict = field(default_factory=dict)
+    """(mm, deg) by which closing the fingers and lifting moved the object in the hand, after each pick that lifted,
+    named by ``Keyframe.key``"""
     elapsed_steps: int = 0
     info: dict = field(default_factory=dict)
     message: str = ""

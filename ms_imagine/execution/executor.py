@@ -34,6 +34,7 @@ import sapien
 
 from mani_skill.utils.structs.pose import Pose, to_sapien_pose
 
+from ms_imagine.geometry import rotation_angle_deg
 from ms_imagine.sim import collision_mesh, entity_points, mesh_file
 
 from .backend import PandaPlanner, quiet
@@ -120,6 +121,7 @@ class KeyframeExecutor:
             seed = (0 if episode_seed is None else int(episode_seed[0])) * 100003 + self.steps
         self.solver = PandaPlanner(env, self.cfg, seed)
         self.keyframe_steps: dict[str, int] = {}
+        self.grasp_shift: Optional[tuple[float, float]] = None  # see pick()
         # straight_lines: joint offset by which the PD arm holding its load settles short of its targets
         self._load_offset = np.zeros(len(self.solver.planner.move_group_joint_indices))
         self.obstacles = self._scene_obstacles() if obstacle_points is None else obstacle_points
@@ -267,8 +269,14 @@ class KeyframeExecutor:
             self.solver.hold_gripper(self.solver.gripper_state, steps)
 
     # ----------------------------------------------------------------------------------------- stages
+    def _object_in_tcp(self) -> np.ndarray:
+        tcp = self.base.agent.tcp.pose.sp.to_transformation_matrix()
+        return np.linalg.inv(tcp) @ self.base.moved_object.pose.sp.to_transformation_matrix()
+
     def pick(self, pick_pose: PoseLike) -> None:
-        """pre-pick, pick, close, lift. Raises StageFailed (nothing grasped) where a motion cannot be planned."""
+        """pre-pick, pick, close, lift. Raises StageFailed (nothing grasped) where a motion cannot be planned.
+        ``grasp_shift`` is then (mm, deg): how far closing the fingers and lifting moved the object in the hand (the
+        ground truth that a policy planning its place from the object as it lay does not see)."""
         pick = to_sapien(pick_pose)
         pre = pick * sapien.Pose([0, 0, -self.cfg.pre_pick_dist])
         lift_of = sapien.Pose([0, 0, self.cfg.lift_height])
@@ -283,17 +291,21 @@ class KeyframeExecutor:
         if not (self._line(pick) if self.cfg.straight_lines else self._move(pick, collide=False, linear_only=True)):
             raise StageFailed("pick")
         self.keyframe_steps["pick"] = self.steps
+        before = self._object_in_tcp()
         self.solver.hold_gripper(self.solver.CLOSED, self.cfg.gripper_steps)
         lift = lift_of * self.base.agent.tcp.pose.sp
         if self.cfg.straight_lines:
             if not self._line(lift) and not self._move(lift, collide=True):
                 raise StageFailed("lift")
-            return
-        # straight up where the screw can (joint limits permitting), else an RRT path around the placement
-        plan = self.solver.plan_screw(lift, False, False) or self.solver.plan_rrt(lift, True, False)
-        if plan is None:
-            raise StageFailed("lift")
-        self.solver.run(plan, refine=self.cfg.settle_steps)
+        else:
+            # straight up where the screw can (joint limits permitting), else an RRT path around the placement
+            plan = self.solver.plan_screw(lift, False, False) or self.solver.plan_rrt(lift, True, False)
+            if plan is None:
+                raise StageFailed("lift")
+            self.solver.run(plan, refine=self.cfg.settle_steps)
+        after = self._object_in_tcp()
+        self.grasp_shift = (1000 * float(np.linalg.norm(after[:3, 3] - before[:3, 3])),
+                            float(rotation_angle_deg(after[:3, :3] @ before[:3, :3].T)))
 
     def _prepare_transport(self) -> bool:
         """Attach the grasped object (cfg.attach) and load the collision world without it; whether it is attached."""
@@ -410,6 +422,7 @@ class KeyframeExecutor:
             success=bool(info.get("success", False)),
             failed_stage=failed_stage,
             keyframe_steps=dict(self.keyframe_steps),
+            grasp_shift={} if self.grasp_shift is None else {"pick": self.grasp_shift},
             elapsed_steps=self.steps,
             info=info,
             message="" if failed_stage is None else f"could not plan stage {failed_stage!r}",

@@ -105,6 +105,7 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
     base = env.unwrapped
     cfg = cfg or exec_config(env)
     steps: dict = {}
+    shifts: dict = {}
     held: dict = {}
     res = None
     for k in range(base.num_cycles):
@@ -132,9 +133,11 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
             failed = f"{failed}_{k}"
         res = ex.result(failed)
         steps.update({_cycle_key(kind, k): v for kind, v in res.keyframe_steps.items()})
+        shifts.update({_cycle_key(kind, k): v for kind, v in res.grasp_shift.items()})
         if failed is not None:
             break
     res.keyframe_steps = steps
+    res.grasp_shift = shifts
     res.held_after_pick = held
     return res
 
