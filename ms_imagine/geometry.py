@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 __all__ = [
+    "quat_angle",
     "make_transform",
     "split_transform",
     "invert_transform",
@@ -286,6 +287,13 @@ def rigid_fit(X: torch.Tensor, Y: torch.Tensor, weights: torch.Tensor | None = N
     resid = ((X @ R.transpose(-1, -2) + t.unsqueeze(-2) - Y) ** 2).sum(-1)
     rmse = ((resid * w).sum(-1) / wsum.squeeze(-1)).sqrt()
     return RigidFit(R, t, make_transform(R, t), rmse)
+
+
+def quat_angle(q1, q2) -> float | np.ndarray:
+    """The angle (rad) of the rotation between unit quaternions (..., 4), either sign of either; a float for one pair."""
+    d = np.abs(np.sum(np.asarray(q1, dtype=np.float64) * np.asarray(q2, dtype=np.float64), -1))
+    out = 2 * np.arccos(np.minimum(d, 1.0))
+    return float(out) if out.ndim == 0 else out
 
 
 def rotation_angle_deg(R: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:

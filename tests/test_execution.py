@@ -132,3 +132,35 @@ def test_exec_config_rejects_unknown_options():
         ExecConfig(attach="sphere")
     with pytest.raises(ValueError, match="place_motion"):
         ExecConfig(place_motion="teleport")
+
+
+def test_a_preplace_candidate_is_followed_by_the_place_candidate_that_continues_it():
+    """The first preplace candidate cannot be planned; the second is a half-turn of the first (the other side of a
+    near-symmetric placement): the place executed with it is its own half-turned place, not the first place."""
+    import numpy as np
+    import sapien
+
+    from ms_imagine.execution.executor import StageFailed
+    from ms_imagine.execution.runner import Choices, _place_first_reachable
+
+    half_turn = [0.0, 0.0, 0.0, 1.0]  # 180 deg about z
+    pre_a, place_a = sapien.Pose([0.0, 0.0, 0.1]), sapien.Pose([0.0, 0.0, 0.0])
+    pre_b, place_b = sapien.Pose([0.002, 0.0, 0.1], half_turn), sapien.Pose([0.002, 0.0, 0.0], half_turn)
+
+    class Executor:
+        ran = None
+
+        def place(self, preplace, place):
+            pre, pl = preplace(), place()  # the executor resolves its callables
+            if pre is pre_a:
+                raise StageFailed("preplace")
+            self.ran = (pre, pl)
+
+    ex = Executor()
+    _place_first_reachable(ex, Choices([pre_a, pre_b]), Choices([place_a, place_b]))
+    assert ex.ran == (pre_b, place_b)
+    # the place candidates' order, not the preplace's index, decides: the continuing place is found where it is
+    ex = Executor()
+    _place_first_reachable(ex, Choices([pre_a, pre_b]), Choices([place_b, place_a]))
+    assert ex.ran == (pre_b, place_b)
+    assert np.allclose(ex.ran[1].q, half_turn)

@@ -214,3 +214,14 @@ def test_place_action_uses_true_inverse(gen):
     a = G.place_action(T_a, T_b)
     assert torch.allclose(T_a @ a, T_b, atol=1e-12)
     assert not torch.allclose(a, T_a.transpose(-1, -2) @ T_b)
+
+
+def test_quat_angle_is_the_rotation_between_two_quaternions_of_either_sign():
+    from scipy.spatial.transform import Rotation
+
+    a, b = Rotation.random(16, random_state=0), Rotation.random(16, random_state=1)
+    want = (a.inv() * b).magnitude()
+    qa, qb = a.as_quat(), b.as_quat()
+    assert np.allclose(G.quat_angle(qa, qb), want, atol=1e-9)
+    assert np.allclose(G.quat_angle(qa, -qb), want, atol=1e-9)  # q and -q are one rotation
+    assert G.quat_angle(qa[0], qa[0]) == pytest.approx(0.0, abs=1e-6) and isinstance(G.quat_angle(qa[0], qb[0]), float)

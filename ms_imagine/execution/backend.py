@@ -26,6 +26,8 @@ import sapien
 
 from mani_skill.examples.motionplanning.panda.motionplanner import PandaArmMotionPlanningSolver
 
+from ms_imagine.geometry import quat_angle
+
 from .config import ExecConfig
 
 __all__ = ["PandaPlanner", "quiet", "seed_planning_rngs", "plan_or_failure"]
@@ -183,8 +185,7 @@ class PandaPlanner(PandaArmMotionPlanningSolver):
         pl.pinocchio_model.compute_forward_kinematics(q)
         got = pl.pinocchio_model.get_link_pose(pl.link_name_2_idx[pl.move_group])
         want = self.to_base(pose)
-        dq = abs(float(np.dot(got[3:], want[3:])))
-        return float(np.linalg.norm(got[:3] - want[:3])), 2 * float(np.arccos(min(1.0, dq)))
+        return float(np.linalg.norm(got[:3] - want[:3])), quat_angle(got[3:], want[3:])
 
     def best_ik(self, pose: sapien.Pose, collide: bool, attach: bool):
         """The collision-free IK solution nearest the current configuration, penalising joints near their limits
@@ -258,7 +259,7 @@ class PandaPlanner(PandaArmMotionPlanningSolver):
         start = np.asarray(pl.pinocchio_model.get_link_pose(ee))
         goal = self.to_base(pose)
         dist = float(np.linalg.norm(goal[:3] - start[:3]))
-        ang = 2 * float(np.arccos(min(1.0, abs(float(np.dot(start[3:], goal[3:]))))))
+        ang = quat_angle(start[3:], goal[3:])
         n = int(max(2, np.ceil(dist / step), np.ceil(ang / 0.02)))
         lim = np.asarray(pl.joint_limits)[: len(idx)]
         path = [q[idx].copy()]

@@ -34,7 +34,7 @@ import sapien
 
 from mani_skill.utils.structs.pose import Pose, to_sapien_pose
 
-from ms_imagine.geometry import rotation_angle_deg
+from ms_imagine.geometry import quat_angle, rotation_angle_deg
 from ms_imagine.sim import collision_mesh, entity_points, mesh_file
 
 from .backend import PandaPlanner, quiet
@@ -329,7 +329,7 @@ class KeyframeExecutor:
         if callable(preplace_pose):  # the object may have shifted in the hand on the way: servo once more
             pre2 = _resolve(preplace_pose)
             dp = np.linalg.norm(pre2.p - pre.p)
-            dr = 2 * np.arccos(min(1.0, abs(float(np.dot(pre2.q, pre.q)))))
+            dr = quat_angle(pre2.q, pre.q)
             if dp > self.cfg.pose_tol[0] or dr > self.cfg.pose_tol[1]:
                 self._move(pre2, collide=False, linear_only=True)  # a correction only: go on from where the arm is
         self.keyframe_steps["preplace"] = self.steps

@@ -19,7 +19,10 @@ from __future__ import annotations
 
 from typing import Callable, Optional
 
+import numpy as np
 import sapien
+
+from ms_imagine.geometry import quat_angle
 
 from .config import ExecConfig, ExecResult
 from .executor import KeyframeExecutor, StageFailed, to_sapien
@@ -81,8 +84,24 @@ def _pick_first_reachable(ex: KeyframeExecutor, pick) -> None:
             raise failure
 
 
+_METRES_PER_RADIAN = 0.05  # how a turn weighs against a distance when poses are compared (as the policy's ranking)
+
+
+def _follow_preplace(place: Choices, preplace: sapien.Pose) -> None:
+    """Point the place candidates at the one that continues ``preplace``: the nearest, by distance plus 5 cm per
+    radian of turn. A preplace and its place turn the object alike (the line between them is an approach), so a
+    preplace from one side of a near-symmetric placement must not be followed by a place from the other."""
+
+    def gap(p: sapien.Pose) -> float:
+        return float(np.linalg.norm(p.p - preplace.p)) + _METRES_PER_RADIAN * quat_angle(p.q, preplace.q)
+
+    poses = [to_sapien(p) for p in place.poses]
+    place.index = min(range(len(poses)), key=lambda i: gap(poses[i]))
+
+
 def _place_first_reachable(ex: KeyframeExecutor, preplace, place) -> None:
-    """ex.place, trying the next preplace candidate while the preplace pose cannot be planned."""
+    """ex.place, trying the next preplace candidate while the preplace pose cannot be planned, each with the place
+    candidate that continues it (_follow_preplace)."""
     choices = preplace if isinstance(preplace, Choices) else None
     while True:
         try:
@@ -90,6 +109,8 @@ def _place_first_reachable(ex: KeyframeExecutor, preplace, place) -> None:
         except StageFailed as f:
             if f.stage != "preplace" or choices is None or not choices.advance():
                 raise
+            if isinstance(place, Choices):
+                _follow_preplace(place, to_sapien(choices()))
 
 
 def _cycle_key(kind: str, k: int) -> str:
