@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 __all__ = [
+    "METRES_PER_RADIAN",
     "quat_angle",
     "make_transform",
     "split_transform",
@@ -289,8 +290,13 @@ def rigid_fit(X: torch.Tensor, Y: torch.Tensor, weights: torch.Tensor | None = N
     return RigidFit(R, t, make_transform(R, t), rmse)
 
 
+METRES_PER_RADIAN = 0.05
+"""How a turn weighs against a distance where two poses are compared as one number (1 rad counted as 5 cm)."""
+
+
 def quat_angle(q1, q2) -> float | np.ndarray:
-    """The angle (rad) of the rotation between unit quaternions (..., 4), either sign of either; a float for one pair."""
+    """The angle (rad) of the rotation between unit quaternions (..., 4), either sign of either; a float for one
+    pair."""
     d = np.abs(np.sum(np.asarray(q1, dtype=np.float64) * np.asarray(q2, dtype=np.float64), -1))
     out = 2 * np.arccos(np.minimum(d, 1.0))
     return float(out) if out.ndim == 0 else out

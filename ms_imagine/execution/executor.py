@@ -147,12 +147,16 @@ class KeyframeExecutor:
             pts = np.concatenate([pts, entity_points(self.base.moved_object, 600)])
         self.solver.planner.update_point_cloud(self.solver.points_to_base(pts), radius=self.cfg.obstacle_radius)
 
+    def _object_in_tcp(self) -> sapien.Pose:
+        """The moved object's pose in the TCP frame, as the simulator has it now."""
+        return self.base.agent.tcp.pose.sp.inv() * self.base.moved_object.pose.sp
+
     def attach_moved_object(self):
         """Model the grasped object on the hand for planning, as ``cfg.attach`` says: its collision mesh, or its
         oriented bounding box (in the TCP frame, grown by cfg.attach_margin on every side, or by 2 %)."""
         obj = self.base.moved_object
         mesh = collision_mesh(obj)
-        T_tcp_obj = self.base.agent.tcp.pose.sp.inv() * obj.pose.sp
+        T_tcp_obj = self._object_in_tcp()
         if self.cfg.attach == "mesh":
             pose = np.concatenate([T_tcp_obj.p, T_tcp_obj.q])
             self.solver.planner.update_attached_mesh(mesh_file(mesh, "attached"), pose)
@@ -269,10 +273,6 @@ class KeyframeExecutor:
             self.solver.hold_gripper(self.solver.gripper_state, steps)
 
     # ----------------------------------------------------------------------------------------- stages
-    def _object_in_tcp(self) -> np.ndarray:
-        tcp = self.base.agent.tcp.pose.sp.to_transformation_matrix()
-        return np.linalg.inv(tcp) @ self.base.moved_object.pose.sp.to_transformation_matrix()
-
     def pick(self, pick_pose: PoseLike) -> None:
         """pre-pick, pick, close, lift. Raises StageFailed (nothing grasped) where a motion cannot be planned.
         ``grasp_shift`` is then (mm, deg): how far closing the fingers and lifting moved the object in the hand (the
@@ -291,7 +291,7 @@ class KeyframeExecutor:
         if not (self._line(pick) if self.cfg.straight_lines else self._move(pick, collide=False, linear_only=True)):
             raise StageFailed("pick")
         self.keyframe_steps["pick"] = self.steps
-        before = self._object_in_tcp()
+        before = self._object_in_tcp().to_transformation_matrix()
         self.solver.hold_gripper(self.solver.CLOSED, self.cfg.gripper_steps)
         lift = lift_of * self.base.agent.tcp.pose.sp
         if self.cfg.straight_lines:
@@ -303,7 +303,7 @@ class KeyframeExecutor:
             if plan is None:
                 raise StageFailed("lift")
             self.solver.run(plan, refine=self.cfg.settle_steps)
-        after = self._object_in_tcp()
+        after = self._object_in_tcp().to_transformation_matrix()
         self.grasp_shift = (1000 * float(np.linalg.norm(after[:3, 3] - before[:3, 3])),
                             float(rotation_angle_deg(after[:3, :3] @ before[:3, :3].T)))
 

@@ -22,7 +22,7 @@ from typing import Callable, Optional
 import numpy as np
 import sapien
 
-from ms_imagine.geometry import quat_angle
+from ms_imagine.geometry import METRES_PER_RADIAN, quat_angle
 
 from .config import ExecConfig, ExecResult
 from .executor import KeyframeExecutor, StageFailed, to_sapien
@@ -84,16 +84,13 @@ def _pick_first_reachable(ex: KeyframeExecutor, pick) -> None:
             raise failure
 
 
-_METRES_PER_RADIAN = 0.05  # how a turn weighs against a distance when poses are compared (as the policy's ranking)
-
-
 def _follow_preplace(place: Choices, preplace: sapien.Pose) -> None:
     """Point the place candidates at the one that continues ``preplace``: the nearest, by distance plus 5 cm per
     radian of turn. A preplace and its place turn the object alike (the line between them is an approach), so a
     preplace from one side of a near-symmetric placement must not be followed by a place from the other."""
 
     def gap(p: sapien.Pose) -> float:
-        return float(np.linalg.norm(p.p - preplace.p)) + _METRES_PER_RADIAN * quat_angle(p.q, preplace.q)
+        return float(np.linalg.norm(p.p - preplace.p)) + METRES_PER_RADIAN * quat_angle(p.q, preplace.q)
 
     poses = [to_sapien(p) for p in place.poses]
     place.index = min(range(len(poses)), key=lambda i: gap(poses[i]))

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from ms_imagine.geometry import invert_transform, rotation_angle_deg, transform_points
+from ms_imagine.geometry import METRES_PER_RADIAN, invert_transform, rotation_angle_deg, transform_points
 from ms_imagine.point_registration import chamfer_distance
 
 from .match import MatchPolicy
@@ -30,7 +30,6 @@ __all__ = ["DemoRefinedPolicy"]
 
 _MAX_POINTS = 512  # points per cloud in the chamfer distance: millimetres do not need more
 METRICS = ("pose", "chamfer")
-METRES_PER_RADIAN = 0.05  # as the Policy's consensus ranking
 
 
 def _subsample(points) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ms_imagine.dataset import conditioning_text, preprocess_cloud
-from ms_imagine.geometry import invert_transform, rigid_fit, transform_points
+from ms_imagine.geometry import METRES_PER_RADIAN, invert_transform, rigid_fit, transform_points
 
 from .actions import pick_pose_world, place_motion_world, place_tcp_world, translation
 from .checkpoint import load_checkpoint, model_from_checkpoint
@@ -185,7 +185,7 @@ class Policy:
         T = np.stack([im.pose if im.kind == "pick" else im.motion for im in ims])
         dt = np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=-1)
         cos = (np.einsum("iab,jab->ij", T[:, :3, :3], T[:, :3, :3]) - 1) / 2
-        d = dt + 0.05 * np.arccos(np.clip(cos, -1, 1))
+        d = dt + METRES_PER_RADIAN * np.arccos(np.clip(cos, -1, 1))
         np.fill_diagonal(d, np.nan)
         score = np.nanmedian(d, axis=1)
         order = [ims[i] for i in np.argsort(score, kind="stable")]
