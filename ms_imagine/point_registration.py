@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Prepared", "Fit", "prepare", "register", "fit_share", "start_rotations", "chamfer_distance"]
+__all__ = ["Prepared", "Fit", "prepare", "register", "register_parts", "fit_share", "start_rotations",
+           "chamfer_distance"]
 
 
 @dataclass(frozen=True)
@@ -128,6 +129,32 @@ def register(source: Prepared, target: Prepared, *, inlier_dist: float = 0.005, 
         fit, rmse = fit_share(T, source, target, inlier_dist)
         if best is None or (fit, -rmse) > (best.fit, -best.rmse):
             best = Fit(T, fit, rmse)
+    return best
+
+
+def register_parts(source: Prepared, target: Prepared, source_part: Prepared, target_part: Prepared, fit: Fit, *,
+                   inlier_dist: float = 0.005) -> Fit:
+    """``fit`` (a registration of source onto target) moved so that two marked parts coincide as well: the points of
+    the colour an instruction names, on a placement whose parts repeat (the dish rack's slots), which a registration
+    of the whole cloud aligns to the wrong repeat as readily as to the right one.
+
+    From ``fit`` translated so that the parts' centroids coincide (a view sees a part's near side, so this is
+    centimetres off), three local GICPs settle into the repeat there: on the whole clouds with a tight radius; with a
+    wide one first; on the parts first. The original fit competes with them, and the one with the largest sum of the
+    parts' inlier share and the whole clouds' fit wins (its ``fit`` and ``rmse`` are the whole clouds')."""
+    T0 = fit.T.copy()
+    T0[:3, 3] += target_part.centroid - (fit.T[:3, :3] @ source_part.centroid + fit.T[:3, 3])
+    tight = 2 * inlier_dist
+    candidates = [fit.T,
+                  _gicp(source, target, T0, tight, 30),
+                  _gicp(source, target, _gicp(source, target, T0, 4 * tight, 30), tight, 30),
+                  _gicp(source, target, _gicp(source_part, target_part, T0, 3 * tight, 30), tight, 30)]
+    best, best_score = fit, -1.0
+    for T in candidates:
+        whole, rmse = fit_share(T, source, target, inlier_dist)
+        score = fit_share(T, source_part, target_part, tight)[0] + whole
+        if score > best_score:
+            best, best_score = Fit(T, whole, rmse), score
     return best
 
 

@@ -246,12 +246,83 @@ def test_the_match_policy_keeps_the_most_recently_used_observed_clouds(monkeypat
     from ms_imagine.point_registration import Fit
 
     policy = MatchPolicy.__new__(MatchPolicy)
-    policy.voxel, policy._observed, policy._fits = 0.004, {}, {}
+    policy.voxel, policy._observed, policy._fits, policy._parts = 0.004, {}, {}, {}
     monkeypatch.setattr(MatchPolicy, "_KEEP_OBSERVED", 2)
     clouds = [_l_shape(200) + i for i in range(3)]
     k0, k1 = policy._prepare_observed(clouds[0]), policy._prepare_observed(clouds[1])
     policy._fits = {("demo", k0): Fit(np.eye(4), 1.0, 0.0), ("demo", k1): Fit(np.eye(4), 1.0, 0.0)}
+    policy._parts = {(k0, "red"): None, (k1, "red"): None}
     prepared = policy._observed[k0]
     assert policy._prepare_observed(clouds[0]) == k0 and policy._observed[k0] is prepared  # reused, now the newest
     k2 = policy._prepare_observed(clouds[2])
     assert list(policy._observed) == [k0, k2] and list(policy._fits) == [("demo", k0)]
+    assert list(policy._parts) == [(k0, "red")]
+
+
+def test_colour_words_name_shaded_renders_of_their_colours():
+    """Each chromatic colour, shaded from 0.5 to 1.3 times its brightness and sRGB-encoded as a render stores it,
+    takes its own name; maroon is not a dim red; an instruction names a colour only when it names exactly one."""
+    from ms_imagine.policy.colours import COLOURS, colour_mask, named_colour
+
+    for name, rgb in COLOURS.items():
+        shades = np.clip(np.outer([0.5, 0.8, 1.0, 1.3], np.asarray(rgb) ** 2.2), 0, 1) ** (1 / 2.2)
+        if name not in ("gray", "silver", "white"):  # the greys differ by less than shading does (module docstring)
+            assert colour_mask(shades, name).all(), name
+    assert not colour_mask([[0.55, 0.0, 0.0]], "red").any() and colour_mask([[0.9, 0.02, 0.0]], "red").all()
+    assert named_colour("put the plate between the azure pillars of the dish rack") == "azure"
+    assert named_colour("put the green chair on the red one") is None and named_colour("stack the wine") is None
+    with pytest.raises(ValueError, match="unknown colour"):
+        colour_mask([[0.0, 0.0, 0.0]], "mauve")
+
+
+def _rack(slot_colours, n=6000, seed=0):
+    """A dish-rack-like placement (a frame 16 x 30 cm, three slots of four pillars 10 cm apart along y) as an (n, 6)
+    cloud, the frame wood-coloured and each slot's pillars in its colour (sRGB); and the slot centres."""
+    import trimesh
+
+    from ms_imagine.policy.colours import COLOURS
+
+    parts, colours = [], []
+    for x in (-0.075, 0.075):
+        parts.append(trimesh.creation.box(extents=[0.01, 0.30, 0.01]).apply_translation([x, 0, 0.005]))
+        colours.append((0.7, 0.6, 0.5))
+    for y in (-0.145, 0.145):
+        parts.append(trimesh.creation.box(extents=[0.16, 0.01, 0.01]).apply_translation([0, y, 0.005]))
+        colours.append((0.7, 0.6, 0.5))
+    centres = np.array([[0.0, y, 0.05] for y in (-0.1, 0.0, 0.1)])
+    for (_, y, _), name in zip(centres, slot_colours):
+        for x in (-0.075, 0.075):
+            for dy in (-0.025, 0.025):
+                parts.append(trimesh.creation.cylinder(0.005, 0.15).apply_translation([x, y + dy, 0.085]))
+                colours.append(np.asarray(COLOURS[name]) ** (1 / 2.2) * 0.9)
+    mesh = trimesh.util.concatenate(parts)
+    face_colour = np.repeat(np.asarray(colours), [len(p.faces) for p in parts], axis=0)
+    pts, faces = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.concatenate([pts, face_colour[faces]], 1), centres
+
+
+def test_the_match_policy_places_at_the_slot_of_the_colour_the_instruction_names():
+    """The demo put the object above its red slot (the first); the observed rack, turned and moved, has its lime
+    pillars at the third slot: the place goes there, where the whole rack's registration alone (an instruction with
+    no colour) repeats the demo's first slot."""
+    from ms_imagine.dataset import Sample
+    from ms_imagine.geometry import transform_points
+    from ms_imagine.policy.match import MatchPolicy
+
+    demo_rack, centres = _rack(["red", "blue", "teal"])
+    obj = np.concatenate([_l_shape(1500) * 0.5, np.full((1500, 3), 0.5)], 1)
+    goal = _turn("z", 0, centres[0] + [0.0, 0.0, 0.05])  # the object's motion: from the origin to above slot 0
+    pab = np.concatenate([demo_rack[:, :3], transform_points(goal, obj[:, :3])])
+    W = _turn("z", 35, (0.3, -0.1, 0.0))
+    observed_rack, _ = _rack(["navy", "orange", "lime"], seed=1)
+    observed_rack[:, :3] = transform_points(W, observed_rack[:, :3])
+    observed_obj = obj.copy()
+    observed_obj[:, :3] += [0.0, 0.3, 0.0]
+    for demo_text, text, slot in (("put it between the red pillars", "put it between the lime pillars", 2),
+                                  ("put it in the rack", "put it in the rack", 0)):
+        s = Sample(pa=demo_rack.astype(np.float32), pb=obj.astype(np.float32), Ta=np.eye(4, dtype=np.float32),
+                   Tb=goal.astype(np.float32), pab=pab.astype(np.float32), kind="place", instruction=demo_text)
+        im = MatchPolicy([s]).predict_place(observed_rack, observed_obj, text, np.eye(4))
+        placed = transform_points(im.motion, observed_obj[:, :3]).mean(0)
+        want = transform_points(W, (centres[slot] + [0.0, 0.0, 0.05])[None])[0] + obj[:, :3].mean(0)
+        assert np.linalg.norm(placed - want) < 0.006, (text, placed, want)  # the slots are 10 cm apart

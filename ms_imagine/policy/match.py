@@ -6,9 +6,12 @@ stored demo clouds and reuse the demo's key-frame.
     place = policy.predict_place(P_a, P_b, "put the phone on the base", tcp, stage="place")
 
 For one key-frame it takes the demo samples of the same kind with the same conditioning text (the same instruction;
-where none has it, the samples whose instruction shares the most words with it), registers each demo's P_b onto the observed P_b (T_B) and, for place
-and preplace, each demo's P_a onto the observed P_a (T_A) (ms_imagine.point_registration), and ranks the demos by
-the registration fit (place: the smaller of the two fits). A demo's targets T_a, T_b then carry over to the observed
+where none has it, the samples whose instruction shares the most words with it), registers each demo's P_b onto
+the observed P_b (T_B) and, for place and preplace, each demo's P_a onto the observed P_a (T_A)
+(ms_imagine.point_registration), and ranks the demos by the registration fit (place: the smaller of the two fits).
+Where the demo's instruction and this one each name a colour (ms_imagine.policy.colours), T_A also brings the demo's
+points of its colour onto the observed points of this one: the goal is the observed part of the named colour, not
+the place where the demo's colour stood (the dish rack's three slots look alike). A demo's targets T_a, T_b then carry over to the observed
 clouds as T_a T_A^-1 and T_b T_B^-1, and the actions are the imagination policy's (ms_imagine.geometry.pick_action,
 place_action): the grasp T_B T_b^-1 and the object's motion T_A T_a^-1 T_b T_B^-1. The best match is returned
 with the next ``candidates - 1`` matches as alternatives, which the agent tries where a pose cannot be planned.
@@ -25,7 +28,9 @@ import numpy as np
 
 from ms_imagine.dataset import Sample, conditioning_text, episodes_per_env, read_training_set
 from ms_imagine.geometry import invert_transform, pick_action, place_action, transform_points
-from ms_imagine.point_registration import Fit, Prepared, prepare, register
+from ms_imagine.point_registration import Fit, Prepared, prepare, register, register_parts
+
+from .colours import colour_mask, named_colour
 
 from .policy import Imagination
 
@@ -60,7 +65,8 @@ class MatchPolicy:
         self.info = info or {}
         self._clouds: dict[str, Prepared] = {}  # prepared demo clouds, by content
         self._observed: dict[str, Prepared] = {}
-        self._fits: dict[tuple[str, str], Fit] = {}  # (demo cloud, observed cloud) -> registration
+        self._fits: dict[tuple, Fit] = {}  # (demo cloud, observed cloud[, colours]) -> registration
+        self._parts: dict[tuple[str, str], Prepared | None] = {}  # (cloud, colour) -> its points of that colour
 
     @classmethod
     def from_training_set(cls, path: str | os.PathLike, **kw) -> "MatchPolicy":
@@ -93,6 +99,7 @@ class MatchPolicy:
                 old = next(iter(self._observed))
                 del self._observed[old]
                 self._fits = {k: f for k, f in self._fits.items() if k[1] != old}
+                self._parts = {k: p for k, p in self._parts.items() if k[0] != old}
             self._observed[key] = prepare(np.asarray(cloud, dtype=np.float64)[:, :3], self.voxel)
         return key
 
@@ -120,6 +127,36 @@ class MatchPolicy:
             self._fits[demo_key, observed_key] = register(self._clouds[demo_key], self._observed[observed_key],
                                                           inlier_dist=self.inlier_dist)
         return self._fits[demo_key, observed_key]
+
+    _MIN_PART, _MAX_PART_SHARE = 10, 1 / 3  # a colour part: at least 10 points, and not most of the cloud
+
+    def _part(self, key: str, cloud: np.ndarray, colour: str | None) -> Prepared | None:
+        """The points of ``cloud`` rendered in ``colour``, prepared for registration; None where there are too few
+        to locate, or so many that the colour does not single out a part (a rack's frame is "silver")."""
+        if colour is None:
+            return None
+        if (key, colour) not in self._parts:
+            mask = colour_mask(cloud[:, 3:6], colour)
+            ok = mask.sum() >= self._MIN_PART and mask.mean() <= self._MAX_PART_SHARE
+            self._parts[key, colour] = prepare(cloud[mask, :3], self.voxel, coarse=False) if ok else None
+        return self._parts[key, colour]
+
+    def _placement_fit(self, demo: _Demo, observed_key: str, observed: np.ndarray, instruction: str) -> Fit:
+        """The demo's placement registered onto the observed one; where both instructions name a colour (the demo's
+        own, and this one), moved so that the two named parts coincide as well (register_parts): "between the azure
+        pillars" then means the observed azure pillars, whichever slot the demo's colour stood at."""
+        fit = self._fit(demo.key_a, demo.sample.pa, observed_key)
+        colours = named_colour(demo.sample.instruction), named_colour(instruction)
+        if None in colours:
+            return fit
+        key = (demo.key_a, observed_key, *colours)
+        if key not in self._fits:
+            demo_part = self._part(demo.key_a, demo.sample.pa.astype(np.float64), colours[0])
+            observed_part = self._part(observed_key, observed, colours[1])
+            self._fits[key] = fit if demo_part is None or observed_part is None else register_parts(
+                self._clouds[demo.key_a], self._observed[observed_key], demo_part, observed_part, fit,
+                inlier_dist=self.inlier_dist)
+        return self._fits[key]
 
     @staticmethod
     def _ranked(ims: list[Imagination], candidates: int) -> Imagination:
@@ -169,7 +206,7 @@ class MatchPolicy:
         ims = []
         for demo in self._candidates(stage, text):
             s = demo.sample
-            fa, fb = self._fit(demo.key_a, s.pa, obs_a), self._fit(demo.key_b, s.pb, obs_b)
+            fa, fb = self._placement_fit(demo, obs_a, pa, instruction), self._fit(demo.key_b, s.pb, obs_b)
             T_a = s.Ta.astype(np.float64) @ invert_transform(fa.T)
             T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
             motion = place_action(T_a, T_b)
