@@ -22,7 +22,7 @@ import sys
 import time
 import traceback
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
@@ -47,7 +47,8 @@ class Args:
     training-free baseline that registers the observed clouds to the demos of --data; pose: the direct relative-pose
     baseline of --checkpoint (`ms-imagine train --predicts pose`)"""
     data: Optional[str] = None
-    """--policy match, or --refine demos: the training set (`ms-imagine demos convert`) whose demos it registers to"""
+    """--policy match, or --refine demos: the training set (`ms-imagine demos convert`) whose demos it registers to;
+    --refine demos with shipped models that ship their demos: default those (demos.h5 beside them)"""
     checkpoint: Optional[str] = None
     """folder holding the pick and place checkpoints (pick.pt / place.pt, or training folders pick/ and place/);
     default: each task's shipped models (its MODELS folder of ms_imagine/checkpoints; the pose baseline's is
@@ -62,9 +63,10 @@ class Args:
     """run r samples the flow with seed policy_seed + r"""
     flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
     """Euler steps per generation (default: the checkpoint's config; --steps is a deprecated alias)"""
-    refine: Literal["none", "icp", "demos"] = "none"
+    refine: Literal["auto", "none", "icp", "demos"] = "auto"
     """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one; demos
-    snaps each key-frame to the nearest of those registered from the demos of --data"""
+    snaps each key-frame to the nearest of those registered from the demos of --data; auto: demos with --data, or
+    with shipped models that ship their demos (the six RLBench tasks', when only those are evaluated), else none"""
     refine_metric: Literal["pose", "chamfer"] = "pose"
     """--refine demos: the distance to the imagined key-frame (ms_imagine.policy.demo_refine): pose (centroid + 5 cm
     per radian) or chamfer (blind to turns about an axis of symmetry)"""
@@ -127,6 +129,23 @@ def shipped_models(env_id: str, policy: str = "imagine") -> Optional[Path]:
         return None
     folder = CHECKPOINT_DIR / (name if policy == "imagine" else f"{name}_pose")
     return folder if folder.is_dir() else None
+
+
+SHIPPED_DEMOS = "demos.h5"  # in a shipped model folder: the training set its models were trained on
+
+
+def resolve_refine(args: Args, env_ids: list[str]) -> Args:
+    """args with --refine auto decided and --data defaulted (see Args.refine and Args.data)."""
+    shipped = None
+    if args.policy == "imagine" and args.checkpoint is None:
+        folders = {shipped_models(e) for e in env_ids}
+        if len(folders) == 1 and None not in folders and (next(iter(folders)) / SHIPPED_DEMOS).is_file():
+            shipped = str(next(iter(folders)) / SHIPPED_DEMOS)
+    refine = args.refine
+    if refine == "auto":
+        refine = "demos" if args.policy == "imagine" and (args.data or shipped) else "none"
+    data = shipped if refine == "demos" and args.data is None else args.data
+    return replace(args, refine=refine, data=data)
 
 
 def model_folders(checkpoint: Optional[str], env_ids: list[str], policy: str) -> dict[str, str]:
@@ -425,11 +444,12 @@ def main(args: Args) -> int:
                         ("--video-size", args.video_size), ("--video-every", args.video_every)):
         at_least(flag, value, 1)
     for flag, given, allowed in (("--checkpoint", args.checkpoint is not None, ("imagine", "pose")),
-                                 ("--refine", args.refine != "none", ("imagine", "pose"))):
+                                 ("--refine", args.refine not in ("none", "auto"), ("imagine", "pose"))):
         if given and args.policy not in allowed:
             raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
-    uses_demos = uses_demo_set(args.policy, args.refine, args.refine_metric, "--data", args.data)
     env_ids = resolve_env_ids(args.env_id)
+    args = resolve_refine(args, env_ids)
+    uses_demos = uses_demo_set(args.policy, args.refine, args.refine_metric, "--data", args.data)
     folders = model_folders(args.checkpoint, env_ids, args.policy) if args.policy in ("imagine", "pose") else {}
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:

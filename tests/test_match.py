@@ -227,16 +227,18 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
     from ms_imagine.eval import run as R
     from ms_imagine.usage import UsageError
 
+    own = str(R.CHECKPOINT_DIR / "rlbench")  # as --checkpoint: a user's models, whose demos eval does not know
     with pytest.raises(UsageError, match="--refine demos needs --data"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", refine="demos", num_episodes=1, quiet=True))
+        R.main(R.Args(env_id="PhoneOnBase-v1", checkpoint=own, refine="demos", num_episodes=1, quiet=True))
     with pytest.raises(UsageError, match="--data is for --policy match or --refine demos"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", data=str(tmp_path / "x.h5"), num_episodes=1, quiet=True))
+        R.main(R.Args(env_id="PhoneOnBase-v1", refine="none", data=str(tmp_path / "x.h5"), num_episodes=1,
+                      quiet=True))
     with pytest.raises(UsageError, match="--refine demos is for --policy imagine"):
         R.main(R.Args(env_id="PhoneOnBase-v1", policy="pose", refine="demos", data="x.h5", quiet=True))
     with pytest.raises(UsageError, match="--refine demos needs --demos"):
         E.main(E.Args(data=str(tmp_path / "x.h5"), refine="demos"))
     with pytest.raises(UsageError, match="--refine-metric is for --refine demos"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", refine_metric="chamfer", quiet=True))
+        R.main(R.Args(env_id="PhoneOnBase-v1", refine="none", refine_metric="chamfer", quiet=True))
 
 
 def test_the_match_policy_keeps_the_most_recently_used_observed_clouds(monkeypatch):
