@@ -1,8 +1,9 @@
 """`ms-imagine quickstart` (what `make quickstart` runs): the shipped Imagination Policy on held-out StackWine-v1
 episodes, with a video and an imagination picture.
 
-It calls `ms-imagine eval` with the task's shipped models (ms_imagine/checkpoints/rlbench), prints success_once,
-and says where the video, the imagination PNGs and the JSON are.
+It calls `ms-imagine eval` with the task's shipped models (ms_imagine/checkpoints/rlbench), refined by the demos
+they were trained on (eval's default, `--refine auto`), prints success_once, and says where the video, the
+imagination PNGs and the JSON are.
 """
 
 from __future__ import annotations
