@@ -3,6 +3,7 @@ refining imagined clouds.
 
     src, tgt = prepare(points_a), prepare(points_b)        # (n, 3) world points -> downsampled, covariances, KdTree
     fit = register(src, tgt)                               # fit.T: (4, 4) with T @ src ~ tgt; fit.fit in [0, 1]
+    fit = register_parts(src, tgt, src_part, tgt_part, fit)  # ... moved so that two marked parts coincide too
 
 small_gicp's GICP is local: it needs a start near the answer. ``register`` is global by trying many starts, each
 with the centroids aligned: the 24 proper sign / axis-order variants of a PCA-frame alignment (what a PCA frame leaves
