@@ -139,8 +139,8 @@ def resolve_refine(args: Args, env_ids: list[str]) -> Args:
     shipped = None
     if args.policy == "imagine" and args.checkpoint is None:
         folders = {shipped_models(e) for e in env_ids}
-        if len(folders) == 1 and None not in folders and (next(iter(folders)) / SHIPPED_DEMOS).is_file():
-            shipped = str(next(iter(folders)) / SHIPPED_DEMOS)
+        demos = folders.pop() / SHIPPED_DEMOS if len(folders) == 1 and None not in folders else None
+        shipped = str(demos) if demos is not None and demos.is_file() else None
     refine = args.refine
     if refine == "auto":
         refine = "demos" if args.policy == "imagine" and (args.data or shipped) else "none"

@@ -6,15 +6,16 @@ stored demo clouds and reuse the demo's key-frame.
     place = policy.predict_place(P_a, P_b, "put the phone on the base", tcp, stage="place")
 
 For one key-frame it takes the demo samples of the same kind with the same conditioning text (the same instruction;
-where none has it, the samples whose instruction shares the most words with it), registers each demo's P_b onto
-the observed P_b (T_B) and, for place and preplace, each demo's P_a onto the observed P_a (T_A)
+where none has it, the samples whose instruction shares the most words with it), registers each demo's P_b onto the
+observed P_b (T_B) and, for place and preplace, each demo's P_a onto the observed P_a (T_A)
 (ms_imagine.point_registration), and ranks the demos by the registration fit (place: the smaller of the two fits).
 Where the demo's instruction and this one each name a colour (ms_imagine.policy.colours), T_A also brings the demo's
-points of its colour onto the observed points of this one: the goal is the observed part of the named colour, not
-the place where the demo's colour stood (the dish rack's three slots look alike). A demo's targets T_a, T_b then carry over to the observed
-clouds as T_a T_A^-1 and T_b T_B^-1, and the actions are the imagination policy's (ms_imagine.geometry.pick_action,
-place_action): the grasp T_B T_b^-1 and the object's motion T_A T_a^-1 T_b T_B^-1. The best match is returned
-with the next ``candidates - 1`` matches as alternatives, which the agent tries where a pose cannot be planned.
+points of its colour onto the observed points of this one: the goal is the observed part of the named colour, not the
+place where the demo's colour stood (the dish rack's three slots look alike). A demo's targets T_a, T_b then carry
+over to the observed clouds as T_a T_A^-1 and T_b T_B^-1, and the actions are the imagination policy's
+(ms_imagine.geometry.pick_action, place_action): the grasp T_B T_b^-1 and the object's motion T_A T_a^-1 T_b T_B^-1.
+The best match is returned with the next ``candidates - 1`` matches as alternatives, which the agent tries where a
+pose cannot be planned.
 """
 
 from __future__ import annotations
