@@ -293,6 +293,8 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
         # the ground truth a policy planning from the first observation does not see (ExecResult.grasp_shift)
         ep["grasp_shift"] = {k: {"mm": round(mm, 3), "deg": round(deg, 3)}
                              for k, (mm, deg) in result.exec.grasp_shift.items()}
+        ep["preplace_error"] = {k: {"mm": round(mm, 3), "deg": round(deg, 3)}
+                                for k, (mm, deg) in result.exec.preplace_error.items()}
     if image_path is not None and result is not None and result.imaginations:
         from ms_imagine.eval.plots import imagination_png
 

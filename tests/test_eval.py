@@ -31,6 +31,8 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     assert ep["held_after_pick"] == {"pick": True}  # the pick completion the real-robot table counts
     (shift,) = ep["grasp_shift"].values()  # the fingers move the phone in the hand by millimetres as they close
     assert list(ep["grasp_shift"]) == ["pick"] and 0 < shift["mm"] < 10 and 0 <= shift["deg"] < 5
+    (aim,) = ep["preplace_error"].values()  # the expert aims its place within a few millimetres (the arm's tracking)
+    assert list(ep["preplace_error"]) == ["preplace"] and 0 < aim["mm"] < 5 and 0 <= aim["deg"] < 2
     import gymnasium as gym
 
     assert 0 < ep["episode_len"] <= gym.spec(env_id).max_episode_steps  # within the task's time limit

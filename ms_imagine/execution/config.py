@@ -110,6 +110,9 @@ class ExecResult:
     grasp_shift: dict = field(default_factory=dict)
     """(mm, deg) by which closing the fingers and lifting moved the object in the hand, after each pick that lifted,
     named by ``Keyframe.key``"""
+    preplace_error: dict = field(default_factory=dict)
+    """(mm, deg) between the moved object and the task's preplace pose when the arm reached each preplace key-frame
+    (before any contact), named by ``Keyframe.key``: how precisely the place was aimed"""
     elapsed_steps: int = 0
     info: dict = field(default_factory=dict)
     message: str = ""

@@ -122,6 +122,7 @@ class KeyframeExecutor:
         self.solver = PandaPlanner(env, self.cfg, seed)
         self.keyframe_steps: dict[str, int] = {}
         self.grasp_shift: Optional[tuple[float, float]] = None  # see pick()
+        self.preplace_error: Optional[tuple[float, float]] = None  # see _reached_preplace()
         # straight_lines: joint offset by which the PD arm holding its load settles short of its targets
         self._load_offset = np.zeros(len(self.solver.planner.move_group_joint_indices))
         self.obstacles = self._scene_obstacles() if obstacle_points is None else obstacle_points
@@ -332,7 +333,7 @@ class KeyframeExecutor:
             dr = quat_angle(pre2.q, pre.q)
             if dp > self.cfg.pose_tol[0] or dr > self.cfg.pose_tol[1]:
                 self._move(pre2, collide=False, linear_only=True)  # a correction only: go on from where the arm is
-        self.keyframe_steps["preplace"] = self.steps
+        self._reached_preplace()
         place = _resolve(place_pose)
         if self.cfg.place_linear:
             ok = self._move(place, collide=False, linear_only=True)
@@ -342,6 +343,14 @@ class KeyframeExecutor:
             raise StageFailed("place")
         self.keyframe_steps["place"] = self.steps
         self.release_and_retreat()
+
+    def _reached_preplace(self) -> None:
+        """Record the preplace key-frame's step and ``preplace_error``: (mm, deg) between the moved object and the
+        task's preplace pose for it, before any contact (the place's precision, as ground truth for diagnosis; the
+        angle counts a spin about an axis of symmetry too)."""
+        self.keyframe_steps["preplace"] = self.steps
+        gap = self.base.object_preplace_pose().sp.inv() * self.base.moved_object.pose.sp
+        self.preplace_error = (1000 * float(np.linalg.norm(gap.p)), float(np.degrees(quat_angle(gap.q, [1, 0, 0, 0]))))
 
     def place_screw(self, place_pose: PoseOrFn) -> None:
         """The place stage along the screw from the TCP pose after the pick to the place pose (cfg.place_motion
@@ -392,7 +401,7 @@ class KeyframeExecutor:
             place = _resolve(place_pose)
             if self._approach_for_line(place, _resolve(preplace_pose), attach, place * back):
                 self._line(_resolve(preplace_pose))
-        self.keyframe_steps["preplace"] = self.steps
+        self._reached_preplace()
         if not self._line(_resolve(place_pose), slow=self.cfg.place_slow):
             raise StageFailed("place")
         self.keyframe_steps["place"] = self.steps
@@ -423,6 +432,7 @@ class KeyframeExecutor:
             failed_stage=failed_stage,
             keyframe_steps=dict(self.keyframe_steps),
             grasp_shift={} if self.grasp_shift is None else {"pick": self.grasp_shift},
+            preplace_error={} if self.preplace_error is None else {"preplace": self.preplace_error},
             elapsed_steps=self.steps,
             info=info,
             message="" if failed_stage is None else f"could not plan stage {failed_stage!r}",

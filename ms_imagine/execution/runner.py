@@ -124,6 +124,7 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
     cfg = cfg or exec_config(env)
     steps: dict = {}
     shifts: dict = {}
+    aims: dict = {}
     held: dict = {}
     res = None
     for k in range(base.num_cycles):
@@ -152,10 +153,12 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
         res = ex.result(failed)
         steps.update({_cycle_key(kind, k): v for kind, v in res.keyframe_steps.items()})
         shifts.update({_cycle_key(kind, k): v for kind, v in res.grasp_shift.items()})
+        aims.update({_cycle_key(kind, k): v for kind, v in res.preplace_error.items()})
         if failed is not None:
             break
     res.keyframe_steps = steps
     res.grasp_shift = shifts
+    res.preplace_error = aims
     res.held_after_pick = held
     return res
 
