@@ -34,7 +34,7 @@ import sapien
 
 from mani_skill.utils.structs.pose import Pose, to_sapien_pose
 
-from ms_imagine.geometry import quat_angle, rotation_angle_deg
+from ms_imagine.geometry import quat_angle
 from ms_imagine.sim import collision_mesh, entity_points, mesh_file
 
 from .backend import PandaPlanner, quiet
@@ -56,6 +56,12 @@ class StageFailed(Exception):
 
 def to_sapien(pose: PoseLike) -> sapien.Pose:
     return to_sapien_pose(pose) if isinstance(pose, Pose) else pose
+
+
+def pose_gap(a: sapien.Pose, b: sapien.Pose) -> tuple[float, float]:
+    """(mm, deg): the translation and the rotation angle of a^-1 b, how far pose b is from pose a."""
+    gap = a.inv() * b
+    return 1000 * float(np.linalg.norm(gap.p)), float(np.degrees(quat_angle(gap.q, [1.0, 0.0, 0.0, 0.0])))
 
 
 def _resolve(p: PoseOrFn) -> sapien.Pose:
@@ -292,7 +298,7 @@ class KeyframeExecutor:
         if not (self._line(pick) if self.cfg.straight_lines else self._move(pick, collide=False, linear_only=True)):
             raise StageFailed("pick")
         self.keyframe_steps["pick"] = self.steps
-        before = self._object_in_tcp().to_transformation_matrix()
+        before = self._object_in_tcp()
         self.solver.hold_gripper(self.solver.CLOSED, self.cfg.gripper_steps)
         lift = lift_of * self.base.agent.tcp.pose.sp
         if self.cfg.straight_lines:
@@ -304,9 +310,7 @@ class KeyframeExecutor:
             if plan is None:
                 raise StageFailed("lift")
             self.solver.run(plan, refine=self.cfg.settle_steps)
-        after = self._object_in_tcp().to_transformation_matrix()
-        self.grasp_shift = (1000 * float(np.linalg.norm(after[:3, 3] - before[:3, 3])),
-                            float(rotation_angle_deg(after[:3, :3] @ before[:3, :3].T)))
+        self.grasp_shift = pose_gap(before, self._object_in_tcp())
 
     def _prepare_transport(self) -> bool:
         """Attach the grasped object (cfg.attach) and load the collision world without it; whether it is attached."""
@@ -349,8 +353,7 @@ class KeyframeExecutor:
         task's preplace pose for it, before any contact (the place's precision, as ground truth for diagnosis; the
         angle counts a spin about an axis of symmetry too)."""
         self.keyframe_steps["preplace"] = self.steps
-        gap = self.base.object_preplace_pose().sp.inv() * self.base.moved_object.pose.sp
-        self.preplace_error = (1000 * float(np.linalg.norm(gap.p)), float(np.degrees(quat_angle(gap.q, [1, 0, 0, 0]))))
+        self.preplace_error = pose_gap(self.base.object_preplace_pose().sp, self.base.moved_object.pose.sp)
 
     def place_screw(self, place_pose: PoseOrFn) -> None:
         """The place stage along the screw from the TCP pose after the pick to the place pose (cfg.place_motion
