@@ -14,6 +14,9 @@ key-frame's (cycle's) instruction:
 - preplace / place: P_a = the placement, P_b = the object, both at the cycle start;
             T_a = A_0^-1 (the placement canonicalised with its ground-truth pose), T_b = T_a . O_k . O_0^-1.
 
+Every sample also records ``held`` = TCP_k^-1 . O_k, the object in the hand at the key-frame: the pick's (fingers
+open) against the preplace's (closed, lifted, before any contact) is how the grasp settled as the fingers closed.
+
 Here O_s is the object's recorded pose at step s (an actor's, or a link's such as a door's: read from the restored
 state, never set), A_0 the placement's and TCP_k the gripper's at key-frame step k; "0" is the cycle's start.
 P_a and P_b are stored as captured (before downsampling); --voxel-size and --num-points are stored as file attrs
@@ -231,7 +234,8 @@ def episode_samples(env, h5_group, ep: _Episode, where: str, cameras=None) -> li
                 pb = clouds["b"]
                 pab = np.concatenate([pa[:, :3] @ Ta[:3, :3].T + Ta[:3, 3], pb[:, :3] @ Tb[:3, :3].T + Tb[:3, 3]])
                 out.append(dict(pa=pa, pb=pb, Ta=Ta, Tb=Tb, pab=pab, kind=kf["kind"], instruction=kf["instruction"],
-                                env_id=base.spec.id, episode_id=ep.episode_id, keyframe=i))
+                                env_id=base.spec.id, episode_id=ep.episode_id, keyframe=i,
+                                held=invert_transform(tcp) @ Ok))
     finally:
         base.set_cycle(0)
     return out

@@ -7,7 +7,14 @@ ms_imagine.execution.runner.run_keyframes executes them, the same function for e
 - `ExpertAgent`: the ground-truth key-frame poses of the task (the paper's "Key-Frame Expert" upper bound).
 - `ImagineAgent`: the Imagination Policy. At the start of each cycle it renders the cameras once, segments P_a and
   P_b with the task's roles, asks the pick generator for the grasp and the place generator for preplace and place.
-  With `reobserve=True` it renders again after the lift and plans the place from the object as held.
+  With `reobserve=True` it renders again after the lift and plans the place from the object as held. Otherwise
+  it plans from the object as it lay; where the policy knows how its demos' grasps settled in the hand as the
+  fingers closed (a grasp's ``extra["settle"]``: the match and demo-refined policies), ``settle=True`` plans the
+  place for the object settled so (``settle_in_hand``). A grasp can settle more than one way (the charger tilts
+  2.6 deg one way or the other on a coin toss of contact), so where the grasp candidates' demos settled differently,
+  one render after the lift tells which: the settling whose predicted object motion the observed object's
+  registration lands nearest (``ImagineAgent._observed_settle``). The place itself stays planned from the first
+  observation, whose clouds are not occluded by the fingers.
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ import numpy as np
 
 from ms_imagine.execution.config import ExecResult
 from ms_imagine.execution.runner import Choices, expert_episode, run_keyframes
-from ms_imagine.geometry import matrix_to_pose, pose_to_matrix
+from ms_imagine.geometry import invert_transform, matrix_to_pose, pose_to_matrix, transform_points
 
 
 @dataclass
@@ -30,6 +37,21 @@ class AgentResult:
     """the policy's predictions (ms_imagine.policy.Imagination), for pictures"""
     error: Optional[str] = None
     """an exception that ended the episode early"""
+
+
+def settle_in_hand(grasp, executed: np.ndarray) -> np.ndarray | None:
+    """How the object will settle in the hand that ran the TCP pose ``executed`` (4, 4) for the predicted ``grasp``:
+    S (TCP frame, after = S @ before) of the grasp's demo (grasp.extra["settle"]) turned into the executed TCP's
+    frame, which may be grasp.pose's 180-degree twin (the gripper's symmetry turns the settling with it). None where
+    the grasp does not know it."""
+    settle = grasp.extra.get("settle")
+    if settle is None:
+        return None
+    offset = invert_transform(grasp.pose) @ executed
+    return invert_transform(offset) @ np.asarray(settle, dtype=np.float64) @ offset
+
+
+_SAME_SETTLE = 0.5  # mm, and deg: settlings nearer than this are one
 
 
 class KeyframeAgent(Protocol):
@@ -54,7 +76,7 @@ class ImagineAgent:
     name = "imagine"
 
     def __init__(self, policy, steps: Optional[int] = None, reobserve: bool = False, cameras=None,
-                 candidates: int = 8):
+                 candidates: int = 8, settle: bool = False):
         """candidates: generations per key-frame, in one batch; the consensus one (Policy._ranked) is tried first
         and the others, in order, where its pre-pick or preplace pose cannot be planned (e.g. a grasp from the far
         side of a body of revolution, which a rotation-invariant model cannot tell from the near side)."""
@@ -65,11 +87,37 @@ class ImagineAgent:
         self.reobserve = reobserve
         self.cameras = cameras
         self.candidates = candidates
+        self.settle = settle and not reobserve  # (re-observed, the object is seen as it is held)
 
     def _clouds(self, env) -> dict:
         from ms_imagine.perception import observe, segment_roles
 
         return segment_roles(observe(env, "pointcloud"), env, 0)
+
+    def _observed_settle(self, env, first_b: np.ndarray, grasps: list, executed: np.ndarray) -> np.ndarray | None:
+        """The settling of the object in the hand (settle_in_hand) among those of the grasp candidates' demos: the
+        only one, or the one whose object motion (the TCP's since the grasp, with the settling) is nearest the
+        registration of the first-frame object cloud onto the object observed now, in the hand."""
+        import sapien
+
+        from ms_imagine.execution.executor import pose_gap
+        from ms_imagine.point_registration import prepare, register
+
+        settles: list = []
+        for g in grasps:
+            S = settle_in_hand(g, executed)
+            if S is not None and all(max(pose_gap(sapien.Pose(S), sapien.Pose(o))) > _SAME_SETTLE for o in settles):
+                settles.append(S)
+        if len(settles) <= 1:
+            return settles[0] if settles else None
+        base = env.unwrapped
+        now = pose_to_matrix(base.agent.tcp.pose)[0].numpy().astype(np.float64)
+        motions = [now @ S @ invert_transform(executed) for S in settles]
+        first, held = prepare(first_b[:, :3], coarse=False), prepare(self._clouds(env)["b"][:, :3], coarse=False)
+        seen = register(first, held, starts=motions, refine=len(motions)).T
+        xyz = first.points
+        gaps = [np.linalg.norm(transform_points(M, xyz) - transform_points(seen, xyz), axis=1).mean() for M in motions]
+        return settles[int(np.argmin(gaps))]
 
     def run_episode(self, env) -> AgentResult:
         imaginations: list = []
@@ -109,7 +157,12 @@ class ImagineAgent:
                 im = self.policy.predict_place(clouds_now["a"], clouds_now["b"], text[stage], tcp, stage=stage,
                                                steps=self.steps, candidates=self.candidates)
                 imaginations.append(im)
-                predicted[stage] = [matrix_to_pose(x.pose) for x in (im, *getattr(im, "extra", {}).get("alternatives", []))]
+                if self.settle and "settle" not in after_lift:  # one look serves preplace and place
+                    after_lift["settle"] = self._observed_settle(env, clouds["b"], grasps, tcp)
+                settle = after_lift.get("settle")
+                unsettle = np.eye(4) if settle is None else invert_transform(settle)
+                predicted[stage] = [matrix_to_pose(x.pose @ unsettle)
+                                    for x in (im, *getattr(im, "extra", {}).get("alternatives", []))]
             return predicted[stage]
 
         class StageChoices(Choices):  # generated when the arm first gets to the stage

@@ -51,6 +51,9 @@ class Args:
     refine_metric: Literal["pose", "chamfer"] = "pose"
     """--refine demos: the distance to the imagined key-frame (ms_imagine.policy.demo_refine): pose (centroid + 5 cm
     per radian) or chamfer (blind to turns about an axis of symmetry)"""
+    refine_average: bool = False
+    """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged frame;
+    ms_imagine.policy.demo_refine)"""
     candidates: int = 1
     """generations per key-frame; the consensus one is scored"""
     limit: Optional[int] = None
@@ -77,7 +80,7 @@ def pose_errors(T_pred: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> d
 def _uses_demos(args: Args) -> bool:
     from ms_imagine.eval.run import uses_demo_set
 
-    return uses_demo_set(args.policy, args.refine, args.refine_metric, "--demos", args.demos)
+    return uses_demo_set(args.policy, args.refine, args.refine_metric, "--demos", args.demos, args.refine_average)
 
 
 def _policy(args: Args, env_ids: list[str]):
@@ -92,7 +95,8 @@ def _policy(args: Args, env_ids: list[str]):
         raise UsageError(f"--checkpoint: the tasks of --data {args.data} have different shipped models "
                          f"({', '.join(sorted(folders))}); pass --checkpoint, or data of one model's tasks")
     return load_policy(folders.pop(), args.seed, args.flow_steps, args.refine, args.policy, required=False,
-                       demos=demos, refine_metric=args.refine_metric)
+                       demos=demos, refine_metric=args.refine_metric,
+                       refine_average=args.refine_average)
 
 
 def _summary(rows: list[dict]) -> dict:

@@ -70,8 +70,15 @@ class Args:
     refine_metric: Literal["pose", "chamfer"] = "pose"
     """--refine demos: the distance to the imagined key-frame (ms_imagine.policy.demo_refine): pose (centroid + 5 cm
     per radian) or chamfer (blind to turns about an axis of symmetry)"""
+    refine_average: bool = False
+    """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged frame;
+    ms_imagine.policy.demo_refine)"""
     reobserve: bool = False
     """render again after the grasp and plan the place from the object as held"""
+    grasp_settle: bool = False
+    """--policy match, --refine demos (without --reobserve): plan the place for the object settled in the hand as
+    the grasp's demos' objects did when their fingers closed (the training set's held poses; where they settled
+    differently, one render after the lift tells which way this one did); default: held rigidly as it lay"""
     candidates: int = 8
     """generations per key-frame (one batch): the consensus one is executed, the others tried where it cannot be
     planned"""
@@ -163,7 +170,8 @@ def model_folders(checkpoint: Optional[str], env_ids: list[str], policy: str) ->
 
 
 def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine: str = "none",
-                policy: str = "imagine", required: bool = True, demos=None, refine_metric: str = "pose"):
+                policy: str = "imagine", required: bool = True, demos=None, refine_metric: str = "pose",
+                refine_average: bool = False):
     """The pick + place Policy of a checkpoint folder (not `required`: whichever of the two it holds); an unreadable
     or mismatched checkpoint, or models of another --policy, is a UsageError. refine "demos": the Policy snapped to
     the MatchPolicy ``demos`` (ms_imagine.policy.demo_refine)."""
@@ -188,15 +196,17 @@ def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine:
     if refine == "demos":
         from ms_imagine.policy.demo_refine import DemoRefinedPolicy
 
-        return DemoRefinedPolicy(loaded, demos, metric=refine_metric)
+        return DemoRefinedPolicy(loaded, demos, metric=refine_metric, average=refine_average)
     return loaded
 
 
-def uses_demo_set(policy: str, refine: str, refine_metric: str, flag: str, path: Optional[str]) -> bool:
+def uses_demo_set(policy: str, refine: str, refine_metric: str, flag: str, path: Optional[str],
+                  refine_average: bool = False) -> bool:
     """Whether the policy registers to the demo set of ``flag`` (--policy match, --refine demos); a demo-set flag
     that does not fit the policy, or a missing one, is a UsageError (eval's --data, eval-poses' --demos)."""
-    if refine_metric != "pose" and refine != "demos":
-        raise UsageError(f"--refine-metric is for --refine demos; this is --refine {refine}")
+    for name, used in (("--refine-metric", refine_metric != "pose"), ("--refine-average", refine_average)):
+        if used and refine != "demos":
+            raise UsageError(f"{name} is for --refine demos; this is --refine {refine}")
     if refine == "demos" and policy != "imagine":
         raise UsageError(f"--refine demos is for --policy imagine; this is --policy {policy}")
     uses = policy == "match" or refine == "demos"
@@ -236,6 +246,17 @@ def check_policy_covers(policy, env) -> list[str]:
     if envs and base.spec.id not in envs:
         out.append(f"{base.spec.id}: the checkpoint was trained on {sorted(envs)} only")
     return out
+
+
+def check_settling_known(agent, policy, env_id: str) -> list[str]:
+    """A warning where --grasp-settle cannot apply: the demo set records no grasp settling for this task."""
+    from ms_imagine.policy.match import MatchPolicy
+
+    demos = policy if isinstance(policy, MatchPolicy) else getattr(policy, "demos", None)
+    if getattr(agent, "settle", False) and isinstance(demos, MatchPolicy) and not demos.knows_settling(env_id):
+        return [f"{env_id}: the demo set records no grasp settling (converted without held poses): the place is "
+                f"planned for the object held rigidly as it lay; reconvert it with `ms-imagine demos convert`"]
+    return []
 
 
 def make_env(env_id: str, camera_size: int, video_size: Optional[int] = None):
@@ -332,6 +353,9 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
         out["refine"] = args.refine
     if args.refine == "demos":
         out["refine_metric"] = args.refine_metric
+        out["refine_average"] = args.refine_average
+    if (args.policy == "match" or args.refine == "demos") and not args.reobserve:
+        out["grasp_settle"] = args.grasp_settle
     interrupted = False
     try:
         for r in range(args.runs):
@@ -340,13 +364,14 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
             elif args.policy == "match":
                 policy = policies[r]
                 out["checkpoint"] = {"data": args.data}
-                agent = ImagineAgent(policy, candidates=args.candidates)
+                agent = ImagineAgent(policy, candidates=args.candidates, settle=args.grasp_settle)
             else:
                 policy = policies[r]
                 out["checkpoint"] = {k: v["path"] for k, v in policy.info.items()}
                 if args.refine == "demos":
                     out["checkpoint"]["data"] = args.data
-                agent = ImagineAgent(policy, steps=args.flow_steps, reobserve=args.reobserve, candidates=args.candidates)
+                agent = ImagineAgent(policy, steps=args.flow_steps, reobserve=args.reobserve, candidates=args.candidates,
+                                     settle=args.grasp_settle)
             if args.policy != "expert":
                 out["demos"] = policy_demos(policy, env_id)
             episodes = []
@@ -354,7 +379,7 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
             for i in bar:
                 if r == 0 and i == 0 and args.policy != "expert":
                     log.reset(seed=args.seed)
-                    for w in check_policy_covers(policy, env):
+                    for w in check_policy_covers(policy, env) + check_settling_known(agent, policy, env_id):
                         warnings.warn(w)
                         out["warnings"].append(w)
                 img = (Path(images) / env_id / f"run{r}_seed{args.seed + i}.png") if images and args.policy != "expert" else None
@@ -451,7 +476,10 @@ def main(args: Args) -> int:
             raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
     env_ids = resolve_env_ids(args.env_id)
     args = resolve_refine(args, env_ids)
-    uses_demos = uses_demo_set(args.policy, args.refine, args.refine_metric, "--data", args.data)
+    uses_demos = uses_demo_set(args.policy, args.refine, args.refine_metric, "--data", args.data, args.refine_average)
+    if args.grasp_settle and (args.reobserve or not uses_demos):
+        raise UsageError("--grasp-settle is for --policy match or --refine demos, without --reobserve (which sees the "
+                         "object as held)")
     folders = model_folders(args.checkpoint, env_ids, args.policy) if args.policy in ("imagine", "pose") else {}
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:
@@ -464,7 +492,8 @@ def main(args: Args) -> int:
     if args.policy == "match":
         policies = {e: [demos] * args.runs for e in env_ids}
     loaded = {folder: [load_policy(folder, args.policy_seed + r, args.flow_steps, args.refine, args.policy,
-                                   demos=demos, refine_metric=args.refine_metric) for r in range(args.runs)]
+                                   demos=demos, refine_metric=args.refine_metric,
+                                   refine_average=args.refine_average) for r in range(args.runs)]
               for folder in dict.fromkeys(folders.values())}
     policies.update({e: loaded[folder] for e, folder in folders.items()})
     results = []

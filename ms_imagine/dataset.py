@@ -47,6 +47,7 @@ __all__ = [
     "write_training_set",
     "merge_training_sets",
     "episodes_per_env",
+    "grasp_settling",
     "demos_of_task",
     "preprocess_cloud",
     "ImagineDataset",
@@ -76,6 +77,7 @@ class Sample:
     env_id: str = ""
     episode_id: int = -1
     keyframe: int = -1
+    held: np.ndarray | None = None  # (4, 4) the object's pose in the TCP frame at the key-frame (None: not recorded)
     source: str = field(default="", compare=False)  # "file.h5:samples/<i>" when read from disk
 
 
@@ -104,6 +106,8 @@ def _check_sample(s: Sample, where: str, rigid_tol: float | None) -> None:
                 f"{getattr(arr, 'shape', type(arr).__name__)}")
         if not np.isfinite(arr).all():
             bad(f"{name} has non-finite values")
+    if s.held is not None and (np.shape(s.held) != (4, 4) or not np.isfinite(s.held).all()):
+        bad(f"held must be a finite (4, 4) pose; got shape {np.shape(s.held)}")
     n, m = s.pa.shape[0], s.pb.shape[0]
     if n < 3 or m < 3:
         bad(f"pa and pb need >= 3 points; got {n} and {m}")
@@ -143,7 +147,8 @@ def read_training_set(path: str | os.PathLike, rigid_tol: float | None = None) -
                 a = g.attrs
                 s = Sample(**arrays, kind=_as_str(a["kind"]), instruction=_as_str(a["instruction"]),
                            env_id=_as_str(a.get("env_id", "")), episode_id=int(a.get("episode_id", -1)),
-                           keyframe=int(a.get("keyframe", -1)), source=where)
+                           keyframe=int(a.get("keyframe", -1)),
+                           held=np.asarray(g["held"][()], dtype=np.float32) if "held" in g else None, source=where)
             except KeyError as e:
                 raise TrainingSetError(f"{where}: missing {e.args[0]!r}") from e
             except (OSError, ValueError, TypeError) as e:
@@ -176,13 +181,15 @@ def write_training_set(path: str | os.PathLike, samples: Iterable[Sample | dict]
                 s = Sample(pa=np.asarray(s.pa, np.float32), pb=np.asarray(s.pb, np.float32),
                            Ta=np.asarray(s.Ta, np.float32), Tb=np.asarray(s.Tb, np.float32),
                            pab=np.asarray(s.pab, np.float32), kind=s.kind, instruction=s.instruction,
-                           env_id=s.env_id, episode_id=int(s.episode_id), keyframe=int(s.keyframe))
+                           env_id=s.env_id, episode_id=int(s.episode_id), keyframe=int(s.keyframe),
+                           held=None if s.held is None else np.asarray(s.held, np.float32))
                 _check_sample(s, f"{path} (sample {i})", rigid_tol)
                 g = group.create_group(str(i))
                 for k in ("pa", "pb", "pab"):  # gzip + shuffle: the point clouds take 40% less room
                     g.create_dataset(k, data=getattr(s, k), compression="gzip", compression_opts=4, shuffle=True)
-                for k in ("Ta", "Tb"):
-                    g.create_dataset(k, data=getattr(s, k))
+                for k in ("Ta", "Tb", "held"):
+                    if getattr(s, k) is not None:
+                        g.create_dataset(k, data=getattr(s, k))
                 g.attrs["kind"] = s.kind
                 g.attrs["instruction"] = s.instruction
                 g.attrs["env_id"] = s.env_id
@@ -426,6 +433,27 @@ def episodes_per_env(samples: Iterable[Sample]) -> dict[str, int]:
     for s in samples:
         episodes.setdefault(s.env_id, set()).add(s.episode_id)
     return {e: len(v) for e, v in sorted(episodes.items())}
+
+
+def grasp_settling(samples: Sequence[Sample]) -> list[np.ndarray | None]:
+    """For each pick sample, how its demo's grasp settled as the fingers closed: S (4, 4, TCP frame) with
+    held(preplace) = S @ held(pick), from the pick and the cycle's preplace that follows it (the first key-frame after
+    the lift, before any contact); None for the other samples and where the demo did not record both. A place planned
+    from the object as it lay, held by that grasp as it was observed, puts the object where the demo's did when its
+    TCP target is T @ S^-1."""
+    order = sorted(range(len(samples)), key=lambda i: (samples[i].env_id, samples[i].episode_id, samples[i].keyframe))
+    out: list[np.ndarray | None] = [None] * len(samples)
+    pick = None  # the index of the episode's last pick, until its preplace
+    for i in order:
+        s = samples[i]
+        if s.kind == "pick":
+            pick = i
+        elif s.kind == "preplace" and pick is not None:
+            p = samples[pick]
+            if (p.env_id, p.episode_id) == (s.env_id, s.episode_id) and p.held is not None and s.held is not None:
+                out[pick] = s.held.astype(np.float64) @ np.linalg.inv(p.held.astype(np.float64))
+            pick = None
+    return out
 
 
 def demos_of_task(summary: dict | None, env_id: str) -> int | None:

@@ -106,6 +106,9 @@ def test_convert_writes_rigid_consistent_samples(phone_training_set):
             held = s.pab[len(s.pa):]
             near = (np.abs(held[:, 0]) < 0.03) & (np.abs(held[:, 1]) < 0.04) & (np.abs(held[:, 2]) < 0.03)
             assert near.mean() > 0.05
+            # held = TCP^-1 O_k and T_b = TCP^-1 O_k O_0^-1: T_b^-1 held is the object's pose where it lay
+            lay = np.linalg.inv(s.Tb.astype(np.float64)) @ s.held
+            assert np.linalg.norm(s.held[:3, 3]) < 0.06 and 0.0 < lay[2, 3] < 0.05, (s.held, lay)
         assert np.isin(s.pb[:, 3:], s.pb[:, 3:]).all() and (s.pb[:, 3:] <= 1).all()
     # place targets are in the placement's frame: about the same goal for both episodes whatever the base's yaw
     # (+-180 deg, which without canonicalisation would move it by decimetres); the centroids of the two partial
@@ -113,6 +116,15 @@ def test_convert_writes_rigid_consistent_samples(phone_training_set):
     place = [s for s in samples if s.kind == "place"]
     c0, c1 = (s.pab[len(s.pa):].mean(0) for s in place)
     assert np.linalg.norm(c0 - c1) < 0.03
+    # the grasp settles by millimetres as the fingers close (not by centimetres: the object is held, not dropped)
+    from ms_imagine.dataset import grasp_settling
+
+    for s, settle in zip(samples, grasp_settling(samples)):
+        if s.kind != "pick":
+            assert settle is None
+        else:
+            turn = np.degrees(np.arccos(np.clip((np.trace(settle[:3, :3]) - 1) / 2, -1, 1)))
+            assert 1e-5 < np.linalg.norm(settle[:3, 3]) < 0.01 and turn < 5
 
 
 def _expect_error(tmp_path, traj, match):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ms_imagine.geometry import invert_transform
+from ms_imagine.geometry import invert_transform, transform_points
 from ms_imagine.point_registration import prepare, register
 
 
@@ -151,7 +151,7 @@ def _turn(axis: str, deg: float, shift=(0.0, 0.0, 0.0)) -> np.ndarray:
     return T
 
 
-def _demo_refined(imagined, demo_candidates, fit_margin=0.15, metric="pose"):
+def _demo_refined(imagined, demo_candidates, fit_margin=0.15, metric="pose", average=False):
     """A DemoRefinedPolicy over stubs: the imagination returns `imagined`, the demos `demo_candidates` (best fit
     first, as MatchPolicy ranks them)."""
     from types import SimpleNamespace
@@ -169,7 +169,7 @@ def _demo_refined(imagined, demo_candidates, fit_margin=0.15, metric="pose"):
                              tcp_in_gripper=torch.eye(4, dtype=torch.float64),
                              predict_place=lambda *a, **k: imagined, predict_pick=lambda *a, **k: imagined)
     demos = SimpleNamespace(demos=demo_candidates, tcp_in_gripper=np.eye(4), predict_place=ranked, predict_pick=ranked)
-    return DemoRefinedPolicy(policy, demos, fit_margin=fit_margin, metric=metric)
+    return DemoRefinedPolicy(policy, demos, fit_margin=fit_margin, metric=metric, average=average)
 
 
 def test_demo_refinement_takes_the_demo_nearest_the_imagination_among_the_well_fitting_ones():
@@ -222,6 +222,81 @@ def test_demo_refinement_by_pose_sees_a_quarter_turn_of_a_blade_about_its_length
                                off.motion)
 
 
+def test_demo_refinement_averages_the_demos_that_agree_with_the_snapped_one():
+    """average=True: demos 1 deg either side of the truth average to it; a flipped fit, a far one and one outside
+    the fit margin are left out; the TCP target follows the averaged motion."""
+    P_b = np.concatenate([_l_shape(400), np.zeros((400, 3))], 1)
+    truth = _turn("z", 0, (0.10, 0.0, 0.0))
+    imagined = _imagination("place", _turn("z", 3, (0.106, 0.0, 0.0)))
+    near = [_imagination("place", _turn("z", d, (0.10, 0.0, 0.0)), fit=0.9) for d in (1.0, -1.0)]
+    flipped = _imagination("place", _turn("z", 180, (0.10, 0.0, 0.0)), fit=0.95)
+    far = _imagination("place", _turn("z", 0, (0.13, 0.0, 0.0)), fit=0.9)
+    unfit = _imagination("place", _turn("z", 1.0, (0.10, 0.0, 0.0)), fit=0.5)
+    tcp = _turn("x", 180, (0.0, 0.0, 0.3))
+    candidates = [flipped, *near, far, unfit]
+    out = _demo_refined(imagined, candidates, average=True).predict_place(P_b, P_b, "", tcp, stage="place")
+    assert out.extra["averaged"] == 2
+    from ms_imagine.geometry import rotation_angle_deg
+
+    assert rotation_angle_deg(out.motion[:3, :3] @ truth[:3, :3].T) < 0.01  # each demo alone: 1 deg
+    assert np.abs(out.motion[:3, 3] - truth[:3, 3]).max() < 1e-4
+    np.testing.assert_allclose(out.pose, out.motion @ tcp, atol=1e-12)
+    single = _demo_refined(imagined, candidates).predict_place(P_b, P_b, "", tcp, stage="place")
+    np.testing.assert_allclose(single.motion, near[0].motion)  # without: the nearest one demo, 1 deg off
+
+
+def test_the_settling_of_a_grasp_turns_with_its_twin():
+    """The place's correction for the grasp's settling: the demo's S for the grasp as predicted; for its 180-degree
+    twin about the TCP z, the same settling seen from the turned hand (a tilt about +y becomes one about -y)."""
+    from eval.agents import settle_in_hand
+
+    grasp = _imagination("pick", np.eye(4), pose=_turn("z", 30, (0.4, 0.1, 0.02)))
+    settle = _turn("y", 2.7, (0.0, 0.0, 0.002))
+    grasp.extra["settle"] = settle
+    np.testing.assert_allclose(settle_in_hand(grasp, grasp.pose), settle, atol=1e-12)
+    twin = settle_in_hand(grasp, grasp.pose @ _turn("z", 180))
+    np.testing.assert_allclose(twin, _turn("y", -2.7, (0.0, 0.0, 0.002)), atol=1e-12)
+    assert settle_in_hand(_imagination("pick", np.eye(4)), np.eye(4)) is None
+
+
+@pytest.mark.parametrize("truth", [0, 1])
+def test_the_agent_tells_which_way_the_grasp_settled_from_one_look(truth):
+    """Two demos whose grasps settled opposite ways (+-2.6 deg, +-1.9 mm, as the charger does): after the lift, one
+    look at the held object (its first-frame cloud moved by the TCP and the true settling, seen from one side, with
+    1 mm of noise) picks the settling that happened; a settling known from one demo only needs no look."""
+    from types import SimpleNamespace
+
+    import torch
+    from mani_skill.utils.structs.pose import Pose
+
+    from eval.agents import ImagineAgent
+    from ms_imagine.geometry import matrix_to_quat
+
+    rng = np.random.default_rng(truth)
+    first = np.concatenate([_l_shape(3000) + [0.4, 0.0, 0.02], np.zeros((3000, 3))], 1)
+    executed = _turn("x", 180, (0.4, 0.0, 0.05))
+    now = _turn("x", 180, (0.35, 0.05, 0.30))
+    settles = [_turn("x", 2.6, (0.0, 0.0019, 0.0)), _turn("x", -2.6, (0.0, -0.0019, 0.0))]
+    grasps = []
+    for S in settles:
+        g = _imagination("pick", np.eye(4), pose=executed)
+        g.extra["settle"] = S
+        grasps.append(g)
+    moved = transform_points(now @ settles[truth] @ invert_transform(executed), first[:, :3])
+    seen = moved[moved[:, 1] < moved[:, 1].mean() + 0.01]  # one side of it
+    seen = seen + rng.normal(0, 0.001, seen.shape)
+    agent = ImagineAgent(SimpleNamespace())
+    looks = []
+    agent._clouds = lambda env: looks.append(1) or {"b": seen}
+    R = torch.as_tensor(now[:3, :3])[None]
+    tcp = Pose.create_from_pq(torch.as_tensor(now[:3, 3])[None], matrix_to_quat(R))
+    env = SimpleNamespace(unwrapped=SimpleNamespace(agent=SimpleNamespace(tcp=SimpleNamespace(pose=tcp))))
+    np.testing.assert_allclose(agent._observed_settle(env, first, grasps, executed), settles[truth])
+    assert looks == [1]
+    np.testing.assert_allclose(agent._observed_settle(env, first, grasps[:1], executed), settles[0])
+    assert looks == [1]
+
+
 def test_eval_refine_demos_needs_the_demos(tmp_path):
     from ms_imagine.eval import poses as E
     from ms_imagine.eval import run as R
@@ -239,6 +314,11 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
         E.main(E.Args(data=str(tmp_path / "x.h5"), refine="demos"))
     with pytest.raises(UsageError, match="--refine-metric is for --refine demos"):
         R.main(R.Args(env_id="PhoneOnBase-v1", refine="none", refine_metric="chamfer", quiet=True))
+    with pytest.raises(UsageError, match="--refine-average is for --refine demos"):
+        E.main(E.Args(data=str(tmp_path / "x.h5"), refine="none", refine_average=True))
+    for kw in (dict(refine="none"), dict(policy="expert"), dict(refine="demos", data="x.h5", reobserve=True)):
+        with pytest.raises(UsageError, match="--grasp-settle is for --policy match or --refine demos"):
+            R.main(R.Args(env_id="PhoneOnBase-v1", grasp_settle=True, quiet=True, **kw))
 
 
 def test_the_match_policy_keeps_the_most_recently_used_observed_clouds(monkeypatch):
@@ -308,7 +388,6 @@ def test_the_match_policy_places_at_the_slot_of_the_colour_the_instruction_names
     pillars at the third slot: the place goes there, where the whole rack's registration alone (an instruction with
     no colour) repeats the demo's first slot."""
     from ms_imagine.dataset import Sample
-    from ms_imagine.geometry import transform_points
     from ms_imagine.policy.match import MatchPolicy
 
     demo_rack, centres = _rack(["red", "blue", "teal"])
@@ -328,3 +407,37 @@ def test_the_match_policy_places_at_the_slot_of_the_colour_the_instruction_names
         placed = transform_points(im.motion, observed_obj[:, :3]).mean(0)
         want = transform_points(W, (centres[slot] + [0.0, 0.0, 0.05])[None])[0] + obj[:, :3].mean(0)
         assert np.linalg.norm(placed - want) < 0.006, (text, placed, want)  # the slots are 10 cm apart
+
+
+def test_the_settling_of_a_demo_episode_goes_with_its_grasp_and_a_set_without_it_is_flagged():
+    """grasp_settling pairs each pick with its episode's preplace (held(preplace) = S @ held(pick)); the match
+    policy's grasp carries it, and an evaluation with --grasp-settle warns where the demo set has none."""
+    from types import SimpleNamespace
+
+    from ms_imagine.dataset import Sample, grasp_settling
+    from ms_imagine.eval.run import check_settling_known
+    from ms_imagine.policy.match import MatchPolicy
+
+    obj = np.concatenate([_l_shape(800), np.full((800, 3), 0.5)], 1).astype(np.float32)
+    S = _turn("x", 2.5, (0.0, 0.002, 0.0))
+    held = _turn("z", 90, (0.0, 0.0, 0.01))
+
+    def episode(i, with_held):
+        kw = lambda kind, h, k: dict(pa=obj, pb=obj, Ta=np.eye(4, dtype=np.float32), Tb=np.eye(4, dtype=np.float32),
+                                     pab=np.concatenate([obj[:, :3], obj[:, :3]]), kind=kind, instruction="put it",
+                                     env_id="E-v1", episode_id=i, keyframe=k,
+                                     held=h.astype(np.float32) if with_held else None)
+        return [Sample(**kw("pick", held, 0)), Sample(**kw("preplace", S @ held, 1)), Sample(**kw("place", held, 2))]
+
+    samples = episode(1, True) + episode(0, True)
+    settles = grasp_settling(samples)
+    for s, settle in zip(samples, settles):
+        assert (settle is None) == (s.kind != "pick")
+        if settle is not None:
+            np.testing.assert_allclose(settle, S, atol=1e-6)
+    grasp = MatchPolicy(samples).predict_pick(obj, "put it")
+    np.testing.assert_allclose(grasp.extra["settle"], S, atol=1e-6)
+    agent = SimpleNamespace(settle=True)
+    assert check_settling_known(agent, MatchPolicy(samples), "E-v1") == []
+    assert "records no grasp settling" in check_settling_known(agent, MatchPolicy(episode(0, False)), "E-v1")[0]
+    assert check_settling_known(SimpleNamespace(settle=False), MatchPolicy(episode(0, False)), "E-v1") == []

@@ -12,15 +12,21 @@ the grasp) as the distance of its centroids plus 5 cm per radian of the rotation
 the chamfer distance of the two moved clouds, which a spin about an axis of symmetry does not change, but neither
 does a quarter-turn of a flat blade about its length (the knife). The other candidates of the pool follow,
 nearest first, as alternatives; the imagination is kept in extra["imagined"].
+
+With ``average`` a place key-frame is not one demo's but the mean of those that agree with the snapped one (their
+moved objects within ``AGREE`` m of it, by ``metric``): each demo's registration of the object's small first-frame
+cloud errs on its own by about a degree (the charger), so the object's points moved by each agreeing demo are
+averaged and the motion is the rigid fit onto that mean (an averaged frame). extra["averaged"] counts them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
-from ms_imagine.geometry import METRES_PER_RADIAN, invert_transform, rotation_angle_deg, transform_points
+from ms_imagine.geometry import METRES_PER_RADIAN, invert_transform, rigid_fit, rotation_angle_deg, transform_points
 from ms_imagine.point_registration import chamfer_distance
 
 from .match import MatchPolicy
@@ -30,6 +36,7 @@ __all__ = ["DemoRefinedPolicy"]
 
 _MAX_POINTS = 512  # points per cloud in the chamfer distance: millimetres do not need more
 METRICS = ("pose", "chamfer")
+AGREE = 0.003  # m: demos whose place is this near the snapped one are averaged with it (a flipped fit is cm off)
 
 
 def _subsample(points) -> np.ndarray:
@@ -50,12 +57,14 @@ def _distance(metric: str, A: np.ndarray, B: np.ndarray, xyz: np.ndarray) -> flo
 class DemoRefinedPolicy:
     """An Imagination Policy whose key-frames are snapped to the demos' (see the module docstring)."""
 
-    def __init__(self, policy: Policy, demos: MatchPolicy, *, fit_margin: float = 0.15, metric: str = "pose") -> None:
+    def __init__(self, policy: Policy, demos: MatchPolicy, *, fit_margin: float = 0.15, metric: str = "pose",
+                 average: bool = False) -> None:
         if not 0.0 <= fit_margin <= 1.0:
             raise ValueError(f"fit_margin={fit_margin}: must be in [0, 1]")
         if metric not in METRICS:
             raise ValueError(f"metric={metric!r}: must be one of {', '.join(METRICS)}")
         self.policy, self.demos, self.fit_margin, self.metric = policy, demos, fit_margin, metric
+        self.average = average
         self.info = policy.info
         self.tcp_in_gripper = demos.tcp_in_gripper  # the returned poses are the demos' grasps
         self._gripper = None if policy.gripper is None else _subsample(policy.gripper["points"])
@@ -103,4 +112,12 @@ class DemoRefinedPolicy:
         def distance(d: Imagination) -> float:
             return _distance(self.metric, d.motion, imagined.motion, xyz)
 
-        return self._snapped(imagined, pool, distance, t0)
+        best = self._snapped(imagined, pool, distance, t0)
+        return self._averaged(best, xyz, np.asarray(current_tcp_pose, dtype=np.float64)) if self.average else best
+
+    def _averaged(self, best: Imagination, xyz: np.ndarray, tcp: np.ndarray) -> Imagination:
+        """``best`` with its motion the rigid fit onto the mean of the agreeing demos' moved points (see above)."""
+        agree = [best, *(d for d in best.extra["alternatives"]
+                         if _distance(self.metric, d.motion, best.motion, xyz) <= AGREE)]
+        motion = rigid_fit(xyz, np.mean([transform_points(d.motion, xyz) for d in agree], 0)).T
+        return dataclasses.replace(best, pose=motion @ tcp, motion=motion, extra={**best.extra, "averaged": len(agree)})

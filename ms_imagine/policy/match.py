@@ -15,7 +15,9 @@ place where the demo's colour stood (the dish rack's three slots look alike). A 
 over to the observed clouds as T_a T_A^-1 and T_b T_B^-1, and the actions are the imagination policy's
 (ms_imagine.geometry.pick_action, place_action): the grasp T_B T_b^-1 and the object's motion T_A T_a^-1 T_b T_B^-1.
 The best match is returned with the next ``candidates - 1`` matches as alternatives, which the agent tries where a
-pose cannot be planned.
+pose cannot be planned. A grasp also carries ``extra["settle"]``: how the demo's object settled in its hand as the
+fingers closed (ms_imagine.dataset.grasp_settling; None where the demo did not record it), which an agent planning
+its place from clouds observed before the grasp applies to the place (eval.agents).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ms_imagine.dataset import Sample, conditioning_text, episodes_per_env, read_training_set
+from ms_imagine.dataset import Sample, conditioning_text, episodes_per_env, grasp_settling, read_training_set
 from ms_imagine.geometry import invert_transform, pick_action, place_action, transform_points
 from ms_imagine.point_registration import Fit, Prepared, prepare, register, register_parts
 
@@ -44,6 +46,7 @@ class _Demo:
     text: str
     key_a: str  # content hashes of the demo's clouds: an episode's key-frames share its first-frame clouds
     key_b: str
+    settle: np.ndarray | None  # how the demo's grasp settled in the hand (dataset.grasp_settling)
 
 
 def _key(cloud) -> str:
@@ -60,7 +63,8 @@ class MatchPolicy:
                  inlier_dist: float = 0.005, info: dict | None = None) -> None:
         if not samples:
             raise ValueError("MatchPolicy needs at least one demo sample")
-        self.demos = [_Demo(s, conditioning_text(s.kind, s.instruction), _key(s.pa), _key(s.pb)) for s in samples]
+        self.demos = [_Demo(s, conditioning_text(s.kind, s.instruction), _key(s.pa), _key(s.pb), settle)
+                      for s, settle in zip(samples, grasp_settling(samples))]
         self.tcp_in_gripper = np.eye(4) if tcp_in_gripper is None else np.asarray(tcp_in_gripper, dtype=np.float64)
         self.voxel, self.inlier_dist = voxel, inlier_dist
         self.info = info or {}
@@ -80,6 +84,11 @@ class MatchPolicy:
                    "texts": sorted({conditioning_text(s.kind, s.instruction) for s in samples})}
         info = {k: {"path": str(path), "step": None, "data_summary": summary} for k in ("pick", "place")}
         return cls(samples, tcp_in_gripper=tcp, info=info, **kw)
+
+    def knows_settling(self, env_id: str) -> bool:
+        """Whether the demos of ``env_id`` recorded how their grasps settled (training sets converted with ``held``
+        poses)."""
+        return any(d.settle is not None for d in self.demos if d.sample.env_id == env_id)
 
     def instructions(self, kind: str) -> list[str]:
         """The conditioning texts of the stored samples of ``kind`` ("pick", or "place" for preplace and place)."""
@@ -186,7 +195,7 @@ class MatchPolicy:
             held = np.concatenate([world[: len(s.pa)], s.pa[:, 3:]], 1)  # the demo's gripper, at the grasp
             ims.append(Imagination("pick", pose, np.eye(4), s.pab.astype(np.float64), world, held, pb, np.eye(4), T_b,
                                    0.0, fb.rmse, 0, text,
-                                   extra={"fit": fb.fit, "demo": s.source}))
+                                   extra={"fit": fb.fit, "demo": s.source, "settle": demo.settle}))
         best = self._ranked(ims, candidates)
         best.seconds = time.perf_counter() - t0
         return best
