@@ -56,9 +56,12 @@ class Args:
     """exit 1 where a report block of this markdown file differs from what the results give"""
 
 
-POLICY_ORDER = ("imagine", "imagine+demos", "imagine+icp", "pose", "match", "expert")  # "+": eval --refine
+# "+": eval --refine, then --refine-average and --grasp-settle where they were on
+POLICY_ORDER = ("imagine", "imagine+demos", "imagine+demos+average+settle", "imagine+icp", "pose", "match", "expert")
 POLICY_NAMES = {"imagine": "Imagination Policy (ms-imagine)",
                 "imagine+demos": "Imagination Policy, refined by the demos (ms-imagine)",
+                "imagine+demos+average+settle": "Imagination Policy, refined by the demos, averaged and settled "
+                                                "(ms-imagine)",
                 "imagine+icp": "Imagination Policy, ICP-refined (ms-imagine)", "pose": "direct relative pose (ms-imagine)",
                 "match": "match policy (ms-imagine)", "expert": "key-frame expert (ms-imagine)"}
 
@@ -129,6 +132,9 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
                 refine = t.get("refine") or data.get("refine") or "none"
                 if refine != "none":
                     policy = f"{policy}+{refine}"
+                for option, suffix in (("refine_average", "average"), ("grasp_settle", "settle")):
+                    if t.get(option, data.get(option)):
+                        policy = f"{policy}+{suffix}"
                 demos = None if policy == "expert" else (t.get("demos") or default_demos)
                 key = (name, policy, demos)
                 groups.setdefault(key, Evaluation(name, policy, demos)).tasks.append(t)

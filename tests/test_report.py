@@ -122,13 +122,17 @@ def test_demo_counts_come_from_the_data_summary_and_older_summaries_give_their_m
 def test_a_refined_evaluation_is_its_own_row(tmp_path):
     """An evaluation with `--refine` is another policy in the tables, not merged with the unrefined one."""
     root = tmp_path / "results"
-    for name, refine in (("imagine_10", None), ("imagine_demos_10", "demos")):
+    for name, refine in (("imagine_10", None), ("imagine_demos_10", "demos"), ("precise", "demos")):
         (root / name).mkdir(parents=True)
         task = _task("PhoneOnBase-v1", [dict(success=True)] * (3 if refine else 1) + [dict()])
         if refine:
             task["refine"] = refine
+        if name == "precise":  # its precision options on
+            task.update(refine_average=True, grasp_settle=True)
         (root / name / "PhoneOnBase-v1.json").write_text(json.dumps(task))
     evals, _ = load_results([str(root)])
-    assert [(e.name, e.policy) for e in evals] == [("imagine_10", "imagine"), ("imagine_demos_10", "imagine+demos")]
+    assert [(e.name, e.policy) for e in evals] == [("imagine_10", "imagine"), ("imagine_demos_10", "imagine+demos"),
+                                                  ("precise", "imagine+demos+average+settle")]
     main = tables(evals, {})["main"]
     assert "| Imagination Policy, refined by the demos (ms-imagine) | 10 | 75.0" in main
+    assert "| Imagination Policy, refined by the demos, averaged and settled (ms-imagine) | 10 | 75.0" in main
