@@ -171,7 +171,8 @@ def main(args: Args) -> int:
 
         write_json(args.json, dict(policy=args.policy, data=args.data, checkpoint=args.checkpoint, demos=args.demos,
                                    refine=args.refine, candidates=args.candidates, summary=summary, criteria=criteria,
-                                   samples=rows) | ({"refine_metric": args.refine_metric} if args.refine == "demos" else {}))
+                                   samples=rows) | ({"refine_metric": args.refine_metric, "refine_average": args.refine_average}
+                                                  if args.refine == "demos" else {}))
         print(f"wrote {args.json}")
     return 0
 
