@@ -38,7 +38,7 @@ from typing import Annotated, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.usage import INTERRUPTED, UsageError, at_least, input_file, output_file, run
+from ms_imagine.usage import INTERRUPTED, UsageError, at_least, choice, input_files, output_file, run
 
 # A restored first frame may differ from the recording by float noise only; anything larger means the task
 # (geometry, randomisation) changed since the demo was recorded.
@@ -243,15 +243,14 @@ def episode_samples(env, h5_group, ep: _Episode, where: str, cameras=None) -> li
 
 def convert(traj_paths: list[str], output: str, voxel_size=0.004, num_points=2048, cameras=None, camera_size=128,
             count=None, quiet=False) -> dict:
-    """Render and convert every episode; on Ctrl-C the episodes finished so far are written, and the result says
-    ``interrupted``."""
+    """Render and convert every episode (the inputs checked first: check_inputs); on Ctrl-C the episodes finished so
+    far are written, and the result says ``interrupted``."""
     from tqdm import tqdm
 
     import ms_imagine  # noqa: F401
     from ms_imagine.dataset import write_training_set
-    from ms_imagine.list_tasks import registered_env_ids
 
-    known = registered_env_ids()
+    check_inputs([Path(p) for p in traj_paths], cameras)
     samples, sources, interrupted = [], [], False
     t0 = time.time()
     n_episodes = 0
@@ -259,9 +258,7 @@ def convert(traj_paths: list[str], output: str, voxel_size=0.004, num_points=204
         path = Path(p)
         h5, meta, episodes = _load_trajectory(path)
         with h5:
-            env_id = (meta.get("env_info") or {}).get("env_id")
-            if env_id not in known:
-                raise DemoError(f"{path}: unknown env id {env_id!r}; ms-imagine tasks: {', '.join(known)}")
+            env_id = meta["env_info"]["env_id"]
             env = _make_env(env_id, meta, camera_size)
             done = 0
             try:
@@ -284,15 +281,30 @@ def convert(traj_paths: list[str], output: str, voxel_size=0.004, num_points=204
     return dict(samples=len(samples), episodes=n_episodes, seconds=time.time() - t0, interrupted=interrupted)
 
 
+def check_inputs(traj_paths: list[Path], cameras: Optional[list[str]]) -> None:
+    """Before any rendering: every trajectory pair is readable, of an ms-imagine task, and has the --cameras."""
+    from ms_imagine.list_tasks import registered_env_ids
+    from ms_imagine.tasks.registry import task_class
+
+    for path in traj_paths:
+        h5, meta, _ = _load_trajectory(path)
+        h5.close()
+        env_id = (meta.get("env_info") or {}).get("env_id")
+        if env_id not in registered_env_ids():
+            raise DemoError(f"{path}: unknown env id {env_id!r}; ms-imagine tasks: {', '.join(registered_env_ids())}")
+        for uid in cameras or ():
+            choice("--cameras", uid, task_class(env_id).CAMERA_UIDS, f"camera of {env_id}")
+
+
 def main(args: Args) -> int:
     for flag, value in (("--num-points", args.num_points), ("--camera-size", args.camera_size), ("--count", args.count)):
         at_least(flag, value, 1)
     at_least("--voxel-size", args.voxel_size, 1e-6)
-    for p in args.traj_path:
-        input_file("--traj-path", p)
-    output_file("--out", args.out, overwrite=args.overwrite)
+    trajs = input_files("--traj-path", args.traj_path)
+    output_file("--out", args.out, overwrite=args.overwrite,
+                inputs=[q for t in trajs for q in (t, t.with_suffix(".json"))])
     try:
-        stats = convert(args.traj_path, args.out, args.voxel_size, args.num_points, args.cameras,
+        stats = convert(trajs, args.out, args.voxel_size, args.num_points, args.cameras,
                         args.camera_size, args.count, args.quiet)
     except DemoError as e:
         raise UsageError(str(e)) from None

@@ -34,7 +34,8 @@ from typing import Annotated, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.usage import INTERRUPTED, UsageError, at_least, catch_interrupts, output_dir, raise_if_interrupted, run
+from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, catch_interrupts, choice, file_name, output_dir,
+                              raise_if_interrupted, run, seed_range)
 
 SOURCE_TYPE = "motionplanning"
 SOURCE_DESC = "ms-imagine key-frame expert: ground-truth key-frame poses executed with mplib (ms_imagine.execution)"
@@ -79,11 +80,7 @@ def check_env_id(env_id: str) -> str:
     """The env id without the "ms_imagine:" prefix; a UsageError for an id this package does not have."""
     from ms_imagine.list_tasks import registered_env_ids
 
-    env_id = env_id.removeprefix("ms_imagine:")
-    ids = registered_env_ids()
-    if env_id not in ids:
-        raise UsageError(f"-e: unknown env id {env_id!r}; ms-imagine tasks: {', '.join(ids)}")
-    return env_id
+    return choice("-e", env_id.removeprefix("ms_imagine:"), registered_env_ids(), "env id")
 
 
 @contextlib.contextmanager
@@ -227,6 +224,8 @@ def main(args: Args) -> int:
                         ("--camera-size", args.camera_size)):
         at_least(flag, value, 1)
     at_least("--max-attempts-factor", args.max_attempts_factor, 0)
+    seed_range("--seed", args.seed, count=args.num_demos)
+    file_name("--traj-name", args.traj_name)
     if args.append and args.overwrite:
         raise UsageError("--append and --overwrite: pass one of them")
     h5, js = output_paths(args.output_dir, env_id, args.traj_name)

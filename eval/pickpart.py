@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Annotated, Iterator, Literal, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.usage import UsageError, at_least, input_file, output_file, run
+from ms_imagine.usage import UsageError, at_least, input_file, output_file, run, seed_range, torch_device
 
 if TYPE_CHECKING:
     import torch
@@ -322,10 +322,15 @@ def main(args: Args) -> int:
     if not kinds:
         raise UsageError("--kinds is empty; give pick, place or both")
     args.kinds = kinds
+    seed_range("--seed", args.seed, count=args.runs)
+    torch_device("--device", args.device)
     if args.data is not None:
         input_file("--data", args.data)
     if args.json is not None:
-        output_file("--json", args.json)
+        from ms_imagine.eval.run import input_paths, shipped_models
+
+        models = [args.checkpoint or shipped_models(ENV_ID)]
+        output_file("--json", args.json, inputs=[args.data, *input_paths(m for m in models if m is not None)])
     try:
         paths = checkpoint_paths(args.checkpoint, kinds)
         policy = Policy.from_checkpoints(pick=paths.get("pick"), place=paths.get("place"), seed=args.seed,

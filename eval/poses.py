@@ -26,7 +26,7 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from ms_imagine.usage import UsageError, at_least, input_file, output_file, run
+from ms_imagine.usage import UsageError, at_least, input_file, output_file, run, seed_range
 
 __all__ = ["Args", "main", "pose_errors", "selection_criteria"]
 
@@ -84,9 +84,11 @@ def _uses_demos(args: Args) -> bool:
 
 
 def _policy(args: Args, env_ids: list[str]):
-    from ms_imagine.eval.run import demo_policy, load_policy, model_folders
+    from ms_imagine.eval.run import check_demos_cover, demo_policy, load_policy, model_folders
 
     demos = demo_policy("--demos", args.demos) if _uses_demos(args) else None
+    if demos is not None:
+        check_demos_cover("--demos", args.demos, demos, env_ids)
     if args.policy == "match":
         return demos
 
@@ -130,9 +132,13 @@ def main(args: Args) -> int:
     at_least("--candidates", args.candidates, 1)
     at_least("--flow-steps", args.flow_steps, 1)
     at_least("--limit", args.limit, 1)
+    seed_range("--seed", args.seed)
     _uses_demos(args)
     if args.json is not None:
-        output_file("--json", args.json)
+        from ms_imagine.eval.run import CHECKPOINT_DIR, input_paths
+
+        models = [args.checkpoint] if args.checkpoint else [d for d in CHECKPOINT_DIR.iterdir() if d.is_dir()]
+        output_file("--json", args.json, inputs=[args.data, args.demos, *input_paths(models)])
     try:
         samples, _ = read_training_set(input_file("--data", args.data))
     except TrainingSetError as e:

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Annotated
 
 import tyro
 
 from ms_imagine.eval import run
+from ms_imagine.usage import output_dir
 
 
 @dataclass
@@ -29,7 +29,7 @@ class Args:
 
 
 def main(args: Args) -> int:
-    out = Path(args.out)
+    out = output_dir("--out", args.out)
     eval_args = run.Args(env_id=args.env_id, policy="imagine", num_episodes=args.num_episodes,
                          json=str(out / "results.json"), video_dir=str(out / "videos"),
                          image_dir=str(out / "images"))

@@ -37,7 +37,7 @@ from typing import Annotated, Optional
 
 import tyro
 
-from ms_imagine.usage import UsageError, input_file, output_file, run
+from ms_imagine.usage import UsageError, input_file, not_an_input, output_file, run
 
 __all__ = ["Args", "main", "markdown_table", "Evaluation", "load_results", "tables", "update_blocks"]
 
@@ -94,7 +94,7 @@ def _read(path: Path) -> dict:
 def _kind(data) -> Optional[str]:
     if not isinstance(data, dict):
         return None
-    if "tasks" in data or "episodes" in data:
+    if "tasks" in data or ("episodes" in data and "env_id" in data):  # (a demo trajectory's json has episodes too)
         return "eval"
     if "protocol" in data and "pick" in data and "rot_err_deg" in (data.get("pick") or {}):
         return "pick-part"
@@ -105,7 +105,10 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
     """The evaluations and pick-part results under the given files / folders (see the module docstring)."""
     groups: dict[tuple, Evaluation] = {}
     pickpart: dict[str, dict] = {}
+    seen: dict[str, Path] = {}
     for item in map(Path, given):
+        if not item.exists():
+            raise UsageError(f"results: {item}: no such file or folder")
         if item.is_dir():
             found = sorted(item.rglob("*.json"))
             if not found:
@@ -113,6 +116,10 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
         else:
             found = [item]
         for path in found:
+            if os.path.realpath(path) in seen:  # a file given twice, or in a folder given too
+                raise UsageError(f"results: {path} given twice (also as {seen[os.path.realpath(path)]}); give each "
+                                 f"once")
+            seen[os.path.realpath(path)] = path
             data = _read(path)
             kind = _kind(data)
             if kind is None:
@@ -371,14 +378,21 @@ def update_blocks(text: str, made: dict[str, str]) -> tuple[str, list[str]]:
     return _BLOCK.sub(repl, text), changed
 
 
+USAGE = "ms-imagine report RESULTS... [--chart PNG] [--update DOC | --check DOC]"
+
+
 def main(args: Args) -> int:
+    if not args.results:
+        raise UsageError(f"RESULTS is required: the eval JSONs or folders of them (usage: {USAGE})")
     if args.update is not None and args.check is not None:
         raise UsageError("--update and --check: give one of them")
     for flag, value in (("--update", args.update), ("--check", args.check)):
         if value is not None:
             input_file(flag, value)
     if args.chart is not None:
-        output_file("--chart", args.chart)
+        chart = output_file("--chart", args.chart, inputs=[args.update, args.check])
+        for item in map(Path, args.results):  # the JSONs under a folder of results are inputs too
+            not_an_input("--chart", chart, item.rglob("*.json") if item.is_dir() else [item])
     evals, pickpart = load_results(args.results, args.demos)
     made = tables(evals, pickpart)
     target = args.update or args.check

@@ -29,8 +29,8 @@ from typing import Annotated, Literal, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, input_file, output_dir, output_file,
-                              raise_if_interrupted)
+from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, choice, input_file, output_dir, output_file,
+                              raise_if_interrupted, seed_range)
 
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; evaluation seeds start here
 SETTLE_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
@@ -228,6 +228,25 @@ def demo_policy(flag: str, path: str):
         return MatchPolicy.from_training_set(input_file(flag, path))
     except TrainingSetError as e:
         raise UsageError(f"{flag}: {e}") from None
+
+
+def check_demos_cover(flag: str, path: str, demos, env_ids) -> None:
+    """A demo set that has no demos of a task cannot serve it (a match or refinement would find nothing)."""
+    missing = [e for e in env_ids if e not in demos.env_ids]
+    if missing:
+        raise UsageError(f"{flag} {path} has no demos of {', '.join(missing)} (it holds {', '.join(demos.env_ids)}); "
+                         f"give a training set with demos of every task evaluated")
+
+
+def input_paths(folders) -> list[Path]:
+    """The checkpoint files of model folders (KIND.pt, or the files of a KIND/ training folder)."""
+    out = []
+    for folder in folders:
+        for kind in ("pick", "place"):
+            for cand in (Path(folder) / f"{kind}.pt", Path(folder) / kind):
+                out += [cand] if cand.is_file() else sorted(q for q in cand.glob("*") if q.is_file())
+        out.append(Path(folder) / SHIPPED_DEMOS)
+    return out
 
 
 def check_policy_covers(policy, env) -> list[str]:
@@ -454,14 +473,11 @@ def resolve_env_ids(name: str) -> list[str]:
     """-e: an env id (with or without the "ms_imagine:" prefix), a task group, or "all"."""
     from ms_imagine.tasks.registry import TASK_GROUPS, task_ids
 
-    name = name.removeprefix("ms_imagine:")
+    name = choice("-e", name.removeprefix("ms_imagine:"), [*task_ids(), "all", *TASK_GROUPS], "env id or group")
     if name == "all":
         return task_ids()
     if name in TASK_GROUPS:
         return task_ids(name)
-    if name not in task_ids():
-        raise UsageError(f"-e: unknown env id {name!r}; ms-imagine tasks: {', '.join(task_ids())}; "
-                         f"or a group: all, {', '.join(TASK_GROUPS)}")
     return [name]
 
 
@@ -470,6 +486,8 @@ def main(args: Args) -> int:
                         ("--candidates", args.candidates), ("--camera-size", args.camera_size),
                         ("--video-size", args.video_size), ("--video-every", args.video_every)):
         at_least(flag, value, 1)
+    seed_range("--seed", args.seed, count=args.num_episodes)
+    seed_range("--policy-seed", args.policy_seed, count=args.runs)
     for flag, given, allowed in (("--checkpoint", args.checkpoint is not None, ("imagine", "pose")),
                                  ("--refine", args.refine not in ("none", "auto"), ("imagine", "pose"))):
         if given and args.policy not in allowed:
@@ -483,12 +501,16 @@ def main(args: Args) -> int:
     folders = model_folders(args.checkpoint, env_ids, args.policy) if args.policy in ("imagine", "pose") else {}
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:
-        output_file("--json", args.json)
+        output_file("--json", args.json, inputs=[args.data, *input_paths(set(folders.values()))])
     for flag, folder in (("--video-dir", args.video_dir), ("--image-dir", args.image_dir)):
         if folder is not None:
+            if args.json is not None and os.path.realpath(folder) == os.path.realpath(args.json):
+                raise UsageError(f"{flag} {folder} is the --json file; give a folder of its own")
             output_dir(flag, folder)
     policies: dict[str, list] = {}  # env id -> one policy per run
     demos = demo_policy("--data", args.data) if uses_demos else None  # deterministic: one serves every run
+    if demos is not None:
+        check_demos_cover("--data", args.data, demos, env_ids)
     if args.policy == "match":
         policies = {e: [demos] * args.runs for e in env_ids}
     loaded = {folder: [load_policy(folder, args.policy_seed + r, args.flow_steps, args.refine, args.policy,

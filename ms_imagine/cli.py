@@ -32,23 +32,36 @@ def _usage(prefix: str = "") -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    from ms_imagine import usage
+
+    usage.guard_stdout()
+    try:
+        status = _dispatch(list(sys.argv[1:] if argv is None else argv))
+        sys.stdout.flush()  # a closed stdout shows here, not at exit
+        return status
+    except KeyboardInterrupt:  # only a closed stdout reaches here: usage.run handles the commands' own
+        if not usage.stdout_closed():
+            raise
+        return usage.STDOUT_CLOSED
+
+
+def _dispatch(argv: list[str]) -> int:
+    from ms_imagine import usage
+
     # longest match first, so "demos generate" wins over a hypothetical "demos"
     for name in sorted(COMMANDS, key=lambda n: -len(n.split())):
         words = name.split()
         if argv[: len(words)] == words:
-            from ms_imagine import usage
-
             module = importlib.import_module(COMMANDS[name][0])
             return usage.run(module.Args, module.main, argv=argv[len(words):], prog=f"ms-imagine {name}")
     groups = {n.split()[0] for n in COMMANDS if " " in n}
-    if argv and argv[0] in groups:  # "ms-imagine demos": its sub-commands
-        known = argv[1:2] == [] or argv[1] in ("-h", "--help")
-        print(_usage(argv[0] + " "), file=sys.stdout if known else sys.stderr)
-        return 0 if known else 2
+    if argv and argv[0] in groups and (argv[1:2] == [] or argv[1] in ("-h", "--help")):  # "ms-imagine demos"
+        print(_usage(argv[0] + " "))
+        return 0
     if argv and argv[0] not in ("-h", "--help"):
-        print(f"error: unknown command {' '.join(argv[:2])!r}\n", file=sys.stderr)
-        print(_usage(), file=sys.stderr)
+        given = " ".join(argv[:2]) if argv[0] in groups else argv[0]
+        print(f"error: unknown command {given!r}{usage.did_you_mean(given, COMMANDS)}; commands: "
+              f"{', '.join(COMMANDS)} (ms-imagine --help)", file=sys.stderr)
         return 2
     print(_usage())
     return 0

@@ -6,7 +6,7 @@ import sys
 from dataclasses import dataclass
 from typing import Optional
 
-from ms_imagine.usage import UsageError, run
+from ms_imagine.usage import choice, run
 
 
 @dataclass
@@ -28,8 +28,8 @@ def registered_env_ids(group: Optional[str] = None) -> list[str]:
 def main(args: Args) -> int:
     from ms_imagine.tasks.registry import TASK_GROUPS, task_class
 
-    if args.group is not None and args.group not in TASK_GROUPS:
-        raise UsageError(f"--group must be one of {', '.join(TASK_GROUPS)}; got {args.group!r}")
+    if args.group is not None:
+        choice("--group", args.group, TASK_GROUPS, "task group")
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     for env_id in registered_env_ids(args.group):

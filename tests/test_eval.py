@@ -63,7 +63,7 @@ def test_planner_failure_is_counted_not_raised(tmp_path, monkeypatch):
 
 
 def test_unknown_env_id_is_a_clear_error(tmp_path):
-    with pytest.raises(UsageError, match="unknown env id 'Nope-v1'"):
+    with pytest.raises(UsageError, match="unknown env id or group 'Nope-v1'"):
         R.main(_args(tmp_path, env_id="Nope-v1"))
 
 

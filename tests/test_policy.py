@@ -571,18 +571,18 @@ def test_checkpoint_roundtrip_and_mismatch(tmp_path):
 
 
 def test_train_cli_resume_and_policy(tmp_path, toy_pick, toy_place):
-    args = tyro.cli(Args, args=["--data", str(toy_pick), "--data", str(toy_pick), "--kind", "pick", "--steps", "3",
+    args = tyro.cli(Args, args=["--data", str(toy_pick), "--kind", "pick", "--steps", "3",
                                 "--out", str(tmp_path / "run"), "--batch-size", "2", "--num-points", "64",
                                 "--quiet"])
-    assert args.data == [toy_pick, toy_pick]
+    assert args.data == [toy_pick]
     r = train_main(args)
     assert r["step"] == 3 and Path(r["model"]).is_file()
     with pytest.raises(UsageError, match="--resume"):
         train_main(args)
     r = train_main(dataclasses.replace(args, steps=5, resume=True))
     ckpt = load_checkpoint(r["checkpoint"])
-    assert ckpt["step"] == 5 and ckpt["data_summary"]["num_samples"] == 24 and "optimizer" in ckpt
-    assert ckpt["data_summary"]["env_ids"] == {"Toy-v1": 24}  # the file was given twice
+    assert ckpt["step"] == 5 and ckpt["data_summary"]["num_samples"] == 12 and "optimizer" in ckpt
+    assert ckpt["data_summary"]["env_ids"] == {"Toy-v1": 12}
     with pytest.raises(UsageError, match="--resume: .* differs .* encoder"):  # a user mistake: one line
         train_main(dataclasses.replace(args, steps=6, resume=True, config="paper"))
     rp = train_main(Args(data=[toy_place], kind="place", steps=2, out=tmp_path / "place", batch_size=2, num_points=64,

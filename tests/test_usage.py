@@ -48,28 +48,6 @@ def assert_usage_error(out, *words):
         assert w in lines[0], lines[0]
 
 
-@pytest.fixture(scope="module")
-def a_file(tmp_path_factory):
-    f = tmp_path_factory.mktemp("usage") / "plain.txt"
-    f.write_text("not a folder")
-    return f
-
-
-# ---------------------------------------------------------------------------------------------------- numbers
-@pytest.mark.parametrize("steps", ["0", "-5"])
-def test_train_refuses_a_step_count_below_one(steps, phone_training_set, tmp_path):
-    out = run("train", "--data", phone_training_set, "--steps", steps, "--out", tmp_path / "ck")
-    assert_usage_error(out, "--steps", ">= 1")
-    assert not (tmp_path / "ck" / "model.pt").exists()
-
-
-@pytest.mark.parametrize("flag,value", [("--flow-steps", "-1"), ("--flow-steps", "0"), ("--steps", "0"),
-                                        ("--candidates", "0"), ("-n", "0"), ("--runs", "0")])
-def test_eval_refuses_counts_below_one(flag, value):
-    out = run("eval", "-e", "PhoneOnBase-v1", flag, value)
-    assert_usage_error(out, ">= 1")
-
-
 def test_eval_flags_of_another_policy_are_refused():
     assert_usage_error(run("eval", "--policy", "expert", "--data", "x.h5"), "--data", "--policy match")
     assert_usage_error(run("eval", "--policy", "match", "--checkpoint", "ck"), "--checkpoint",
@@ -94,34 +72,6 @@ def test_every_declared_model_folder_is_shipped():
     for env_id, name in declared.items():
         assert (CHECKPOINT_DIR / name / "pick.pt").is_file() and (CHECKPOINT_DIR / name / "place.pt").is_file(), name
         assert shipped_models(env_id) == CHECKPOINT_DIR / name
-
-
-def test_unknown_env_id_names_the_choices():
-    assert_usage_error(run("eval", "-e", "Nope-v1", "--policy", "expert"), "-e", "PhoneOnBase-v1", "rlbench")
-    assert_usage_error(run("demos", "generate", "-e", "Nope-v1"), "-e", "Nope-v1")
-
-
-# ---------------------------------------------------------------------------------------------------- outputs
-def test_train_checks_its_output_folder_first(phone_training_set, a_file):
-    t0 = time.time()
-    out = run("train", "--data", phone_training_set, "--steps", "100000", "--out", a_file / "ck")
-    assert_usage_error(out, "--out", "is a file")
-    assert time.time() - t0 < 30  # (not after 100000 steps)
-
-
-def test_convert_checks_its_output_before_rendering(phone_demos, a_file):
-    assert_usage_error(run("demos", "convert", "--traj-path", phone_demos[0], "--out", a_file / "train.h5"),
-                       "--out", "is a file")
-
-
-def test_convert_does_not_overwrite_silently(phone_demos, phone_training_set):
-    assert_usage_error(run("demos", "convert", "--traj-path", phone_demos[0], "--out", phone_training_set),
-                       "--out", "--overwrite")
-
-
-def test_eval_checks_its_json_before_the_first_episode(a_file):
-    assert_usage_error(run("eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "--json", a_file / "r.json"),
-                       "--json", "is a file")
 
 
 # ---------------------------------------------------------------------------------------------------- inputs

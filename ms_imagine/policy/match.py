@@ -85,6 +85,11 @@ class MatchPolicy:
         info = {k: {"path": str(path), "step": None, "data_summary": summary} for k in ("pick", "place")}
         return cls(samples, tcp_in_gripper=tcp, info=info, **kw)
 
+    @property
+    def env_ids(self) -> list[str]:
+        """The tasks the demos are of."""
+        return sorted({d.sample.env_id for d in self.demos})
+
     def knows_settling(self, env_id: str) -> bool:
         """Whether the demos of ``env_id`` recorded how their grasps settled (training sets converted with ``held``
         poses)."""

@@ -25,7 +25,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from ms_imagine.usage import UsageError, at_least, input_file, output_dir
+from ms_imagine.usage import UsageError, at_least, input_files, not_an_input, output_dir, seed_range, torch_device
 
 __all__ = ["Args", "collate", "config_or_usage_error", "lr_at", "main", "parse_set"]
 
@@ -152,6 +152,9 @@ def _dist_env() -> tuple[int, int, int] | None:
     return None
 
 
+OUTPUTS = ("checkpoint.pt", "model.pt", "metrics.jsonl")  # what a training writes into --out
+
+
 def _check(args: Args) -> None:
     """Every user mistake that can be seen before the data is read."""
     for flag, value, low in (("--steps", args.steps, 1), ("--batch-size", args.batch_size, 1),
@@ -159,12 +162,16 @@ def _check(args: Args) -> None:
                              ("--max-minutes", args.max_minutes, 1e-6), ("--num-workers", args.num_workers, 0),
                              ("--threads", args.threads, 1), ("--lr", args.lr, 1e-12)):
         at_least(flag, value, low)
-    for p in args.data:
-        input_file("--data", p)
-    output_dir("--out", args.out)
-    if (Path(args.out) / "checkpoint.pt").exists() and not args.resume:
+    seed_range("--seed", args.seed, count=int(os.environ.get("WORLD_SIZE", 1)))  # rank r trains with seed + r
+    torch_device("--device", args.device)
+    data = input_files("--data", args.data)
+    out = Path(args.out)
+    for name in OUTPUTS:
+        not_an_input("--out", out / name, data)
+    if (out / "checkpoint.pt").exists() and not args.resume:
         raise UsageError(f"--out {args.out} already holds a checkpoint.pt; pass --resume to continue it or choose "
                          f"another --out")
+    output_dir("--out", out)
 
 
 def main(args: Args) -> dict:
@@ -230,6 +237,15 @@ def main(args: Args) -> dict:
             tqdm.write(f"resuming with changed settings: {changed}")
         if resume["kind"] != args.kind:
             raise UsageError(f"--resume: {ckpt_path} is a {resume['kind']!r} run; --kind {args.kind} was given")
+        done = int(resume["step"])
+        if done > args.steps:
+            raise UsageError(f"--steps {args.steps}: {ckpt_path} is already at step {done}; pass a larger --steps "
+                             f"to train on")
+        if done == args.steps and model_path.is_file():  # a finished stage of a resumable schedule: change nothing
+            if is_main:
+                tqdm.write(f"{model_path} is already at step {done} (--steps {args.steps}): nothing to do")
+            return {"checkpoint": str(ckpt_path), "model": str(model_path), "step": done,
+                    "loss": (resume.get("extra") or {}).get("loss"), "seconds": 0.0, "step_seconds": 0.0}
     elif args.resume and is_main:
         tqdm.write(f"--resume: no {ckpt_path} yet; starting from scratch")
 
@@ -288,7 +304,7 @@ def main(args: Args) -> dict:
 
     bar = tqdm(total=args.steps, initial=step, dynamic_ncols=True, disable=not is_main or args.quiet,
                desc=f"train {args.kind} [{cfg.name}]")
-    ema = None
+    ema = (resume.get("extra") or {}).get("loss") if resume is not None else None  # the loss it was saved at
     t_start = time.perf_counter()
     t_steps, n_timed = 0.0, 0
     train_model.train()
