@@ -65,8 +65,8 @@ class Args:
     """Euler steps per generation (default: the checkpoint's config; --steps is a deprecated alias)"""
     refine: Literal["auto", "none", "icp", "demos"] = "auto"
     """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one; demos
-    snaps each key-frame to the nearest of those registered from the demos of --data; auto: demos with --data, or
-    with shipped models that ship their demos (the six RLBench tasks', when only those are evaluated), else none"""
+    snaps each key-frame to the nearest of those registered from the demos of --data; auto, for each task: demos
+    with --data, or with shipped models that ship their demos (demos.h5 beside them), else none"""
     refine_metric: Literal["pose", "chamfer"] = "pose"
     """--refine demos: the distance to the imagined key-frame (ms_imagine.policy.demo_refine): pose (centroid + 5 cm
     per radian) or chamfer (blind to turns about an axis of symmetry)"""
@@ -141,12 +141,13 @@ def shipped_models(env_id: str, policy: str = "imagine") -> Optional[Path]:
 SHIPPED_DEMOS = "demos.h5"  # in a shipped model folder: the training set its models were trained on
 
 
-def resolve_refine(args: Args, env_ids: list[str]) -> Args:
-    """args with --refine auto decided and --data defaulted (see Args.refine and Args.data)."""
+def resolve_refine(args: Args, env_id: str) -> Args:
+    """args for one task with --refine auto decided and --data defaulted (see Args.refine and Args.data): each task
+    by its own shipped models, so `-e all` runs every task as `-e ID` would."""
     shipped = None
     if args.policy == "imagine" and args.checkpoint is None:
-        folders = {shipped_models(e) for e in env_ids}
-        demos = folders.pop() / SHIPPED_DEMOS if len(folders) == 1 and None not in folders else None
+        folder = shipped_models(env_id)
+        demos = folder / SHIPPED_DEMOS if folder is not None else None
         shipped = str(demos) if demos is not None and demos.is_file() else None
     refine = args.refine
     if refine == "auto":
@@ -493,34 +494,43 @@ def main(args: Args) -> int:
         if given and args.policy not in allowed:
             raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
     env_ids = resolve_env_ids(args.env_id)
-    args = resolve_refine(args, env_ids)
-    uses_demos = uses_demo_set(args.policy, args.refine, args.refine_metric, "--data", args.data, args.refine_average)
-    if args.grasp_settle and (args.reobserve or not uses_demos):
+    tasks = {e: resolve_refine(args, e) for e in env_ids}  # each task's own resolved options
+    uses_demos = {e: uses_demo_set(a.policy, a.refine, a.refine_metric, "--data", a.data, a.refine_average)
+                  for e, a in tasks.items()}
+    if args.grasp_settle and (args.reobserve or not all(uses_demos.values())):
         raise UsageError("--grasp-settle is for --policy match or --refine demos, without --reobserve (which sees the "
                          "object as held)")
     folders = model_folders(args.checkpoint, env_ids, args.policy) if args.policy in ("imagine", "pose") else {}
+    data_paths = list(dict.fromkeys(a.data for a in tasks.values() if a.data is not None))
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:
-        output_file("--json", args.json, inputs=[args.data, *input_paths(set(folders.values()))])
+        output_file("--json", args.json, inputs=[*data_paths, *input_paths(set(folders.values()))])
     for flag, folder in (("--video-dir", args.video_dir), ("--image-dir", args.image_dir)):
         if folder is not None:
             if args.json is not None and os.path.realpath(folder) == os.path.realpath(args.json):
                 raise UsageError(f"{flag} {folder} is the --json file; give a folder of its own")
             output_dir(flag, folder)
+    # deterministic: one MatchPolicy per demo set serves every run and every task of it
+    demo_sets = {path: demo_policy("--data", path)
+                 for path in dict.fromkeys(a.data for e, a in tasks.items() if uses_demos[e])}
+    for path, demos in demo_sets.items():
+        check_demos_cover("--data", path, demos, [e for e, a in tasks.items() if uses_demos[e] and a.data == path])
     policies: dict[str, list] = {}  # env id -> one policy per run
-    demos = demo_policy("--data", args.data) if uses_demos else None  # deterministic: one serves every run
-    if demos is not None:
-        check_demos_cover("--data", args.data, demos, env_ids)
-    if args.policy == "match":
-        policies = {e: [demos] * args.runs for e in env_ids}
-    loaded = {folder: [load_policy(folder, args.policy_seed + r, args.flow_steps, args.refine, args.policy,
-                                   demos=demos, refine_metric=args.refine_metric,
-                                   refine_average=args.refine_average) for r in range(args.runs)]
-              for folder in dict.fromkeys(folders.values())}
-    policies.update({e: loaded[folder] for e, folder in folders.items()})
+    loaded: dict[tuple, list] = {}  # (model folder, refine, demo set) -> one policy per run
+    for e, a in tasks.items():
+        demos = demo_sets.get(a.data) if uses_demos[e] else None
+        if a.policy == "match":
+            policies[e] = [demos] * a.runs
+        elif e in folders:
+            key = (folders[e], a.refine, a.data if demos is not None else None)
+            if key not in loaded:
+                loaded[key] = [load_policy(folders[e], a.policy_seed + r, a.flow_steps, a.refine, a.policy,
+                                           demos=demos, refine_metric=a.refine_metric,
+                                           refine_average=a.refine_average) for r in range(a.runs)]
+            policies[e] = loaded[key]
     results = []
     for env_id in env_ids:
-        res = evaluate_task(args, env_id, policies.get(env_id, []))
+        res = evaluate_task(tasks[env_id], env_id, policies.get(env_id, []))
         results.append(res)
         stages = "".join(f"  {k}: {v:.4f}" for k, v in res.get("stages", {}).items())  # multi-stage tasks
         print(f"{env_id}: success_once: {res['success_once']:.4f} +- {res['std_err']:.4f}  "

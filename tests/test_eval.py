@@ -67,46 +67,51 @@ def test_unknown_env_id_is_a_clear_error(tmp_path):
         R.main(_args(tmp_path, env_id="Nope-v1"))
 
 
-def test_refine_auto_snaps_the_shipped_rlbench_models_to_their_demos():
-    """--refine auto (the default): the shipped RLBench models are refined by the demos they were trained on (their
-    folder's demos.h5); a user's --checkpoint, a mixed task group, another policy or --refine none are not; --data
-    chooses the demos."""
+def test_refine_auto_snaps_the_shipped_models_to_their_demos():
+    """--refine auto (the default), for each task: shipped models are refined by the demos they were trained on (their
+    folder's demos.h5), so `-e all` runs every task as `-e ID` would; a user's --checkpoint, another policy or
+    --refine none are not; --data chooses the demos."""
     from pathlib import Path
 
     shipped = str(R.CHECKPOINT_DIR / "rlbench" / R.SHIPPED_DEMOS)
 
     def resolved(**kw):
         args = R.Args(**kw)
-        args = R.resolve_refine(args, R.resolve_env_ids(args.env_id))
-        return args.refine, args.data
+        return {e: (a.refine, a.data) for e in R.resolve_env_ids(args.env_id) for a in [R.resolve_refine(args, e)]}
 
-    assert resolved() == ("demos", shipped)  # StackWine-v1, the quickstart's task
-    assert resolved(env_id="rlbench") == ("demos", shipped)
-    assert resolved(env_id="all") == ("none", None)  # the other groups' models ship no demos
-    assert resolved(env_id="MugTree-v1") == ("none", None)
-    assert resolved(checkpoint="runs/mine") == ("none", None)
-    assert resolved(refine="none") == ("none", None) and resolved(policy="pose") == ("none", None)
-    assert resolved(checkpoint="runs/mine", data="mine.h5") == ("demos", "mine.h5")
-    assert resolved(refine="demos") == ("demos", shipped) and Path(shipped).is_file()
+    assert resolved() == {"StackWine-v1": ("demos", shipped)}  # the quickstart's task
+    assert set(resolved(env_id="rlbench").values()) == {("demos", shipped)}
+    every = resolved(env_id="all")
+    for env_id, (refine, data) in every.items():
+        demos = R.shipped_models(env_id) / R.SHIPPED_DEMOS
+        assert (refine, data) == (("demos", str(demos)) if demos.is_file() else ("none", None)), env_id
+        assert every[env_id] == resolved(env_id=env_id)[env_id]  # a task set does not change a task's policy
+    assert resolved(env_id="PickPart-v1") == {"PickPart-v1": ("none", None)}  # its models ship no demos
+    assert resolved(checkpoint="runs/mine") == {"StackWine-v1": ("none", None)}
+    assert resolved(refine="none") == resolved(policy="pose") == {"StackWine-v1": ("none", None)}
+    assert resolved(checkpoint="runs/mine", data="mine.h5") == {"StackWine-v1": ("demos", "mine.h5")}
+    assert resolved(refine="demos") == {"StackWine-v1": ("demos", shipped)} and Path(shipped).is_file()
 
 
 def test_the_shipped_demos_are_the_shipped_models_training_set():
-    """demos.h5 beside the shipped RLBench pair holds the instructions (with their counts) and the episodes per task
+    """Every demos.h5 beside a shipped model pair holds the instructions (with their counts) and the episodes per task
     that each model's checkpoint records of its training set."""
     from collections import Counter
 
     from ms_imagine.dataset import KIND_GROUPS, read_training_set
     from ms_imagine.policy.policy import Policy
 
-    folder = R.CHECKPOINT_DIR / "rlbench"
-    samples, _ = read_training_set(folder / R.SHIPPED_DEMOS)
-    models = Policy.from_checkpoints(pick=folder / "pick.pt", place=folder / "place.pt")
-    for kind, info in models.info.items():
-        ours = [s for s in samples if s.kind in KIND_GROUPS[kind]]
-        summary = info["data_summary"]
-        assert dict(Counter(s.instruction for s in ours)) == summary["instructions"], kind
-        assert dict(Counter(s.env_id for s in ours)) == summary["env_ids"], kind
-        assert len({(s.env_id, s.episode_id) for s in ours}) == summary["episodes"], kind
+    folders = [f for f in sorted(R.CHECKPOINT_DIR.iterdir()) if (f / R.SHIPPED_DEMOS).is_file()]
+    assert R.CHECKPOINT_DIR / "rlbench" in folders
+    for folder in folders:
+        samples, _ = read_training_set(folder / R.SHIPPED_DEMOS)
+        models = Policy.from_checkpoints(pick=folder / "pick.pt", place=folder / "place.pt")
+        for kind, info in models.info.items():
+            ours = [s for s in samples if s.kind in KIND_GROUPS[kind]]
+            summary = info["data_summary"]
+            assert dict(Counter(s.instruction for s in ours)) == summary["instructions"], (folder.name, kind)
+            assert dict(Counter(s.env_id for s in ours)) == summary["env_ids"], (folder.name, kind)
+            assert len({(s.env_id, s.episode_id) for s in ours}) == summary["episodes"], (folder.name, kind)
 
 
 def test_runs_give_std_err(tmp_path):
