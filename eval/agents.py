@@ -20,7 +20,7 @@ ms_imagine.execution.runner.run_keyframes executes them, the same function for e
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional, Protocol
+from typing import Optional
 
 import numpy as np
 
@@ -35,8 +35,6 @@ class AgentResult:
     """what the executor did (failed_stage, key-frame steps)"""
     imaginations: list = field(default_factory=list)
     """the policy's predictions (ms_imagine.policy.Imagination), for pictures"""
-    error: Optional[str] = None
-    """an exception that ended the episode early"""
 
 
 def settle_in_hand(grasp, executed: np.ndarray) -> np.ndarray | None:
@@ -54,12 +52,6 @@ def settle_in_hand(grasp, executed: np.ndarray) -> np.ndarray | None:
 _SAME_SETTLE = 0.5  # mm, and deg: settlings nearer than this are one
 
 
-class KeyframeAgent(Protocol):
-    name: str
-
-    def run_episode(self, env) -> AgentResult: ...
-
-
 class ExpertAgent:
     """Ground-truth key-frame poses from the simulator state: the demo expert (ms_imagine.execution.runner), run on
     the episode the evaluation loop has just reset."""
@@ -75,8 +67,8 @@ class ImagineAgent:
 
     name = "imagine"
 
-    def __init__(self, policy, steps: Optional[int] = None, reobserve: bool = False, cameras=None,
-                 candidates: int = 8, settle: bool = False):
+    def __init__(self, policy, steps: Optional[int] = None, reobserve: bool = False, candidates: int = 8,
+                 settle: bool = False):
         """candidates: generations per key-frame, in one batch; the consensus one (Policy._ranked) is tried first
         and the others, in order, where its pre-pick or preplace pose cannot be planned (e.g. a grasp from the far
         side of a body of revolution, which a rotation-invariant model cannot tell from the near side)."""
@@ -85,7 +77,6 @@ class ImagineAgent:
         self.policy = policy
         self.steps = steps
         self.reobserve = reobserve
-        self.cameras = cameras
         self.candidates = candidates
         self.settle = settle and not reobserve  # (re-observed, the object is seen as it is held)
 

@@ -316,7 +316,6 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
     try:
         result = agent.run_episode(log)
         failed_stage = result.exec.failed_stage
-        error = result.error
         for _ in range(SETTLE_STEPS):
             log.step(_hold_action(env))
     except Exception as e:  # noqa: BLE001 - one broken episode must not end the evaluation
@@ -459,12 +458,12 @@ def write_json(path: str, data) -> None:
 
 
 def print_table(results: list[dict], policy: str) -> None:
-    from ms_imagine.eval.paper import paper_success, short_name
+    from ms_imagine.eval.paper import paper_row, paper_success, short_name
 
     print(f"\n{'task':<18} {'success_once':>14} {'at_end':>8} {'len':>6}   paper (10 demos / expert)")
     for r in results:
         name = short_name(r["env_id"])
-        paper = paper_success(r["env_id"], policy)
+        paper = paper_success(r["env_id"], paper_row(policy))
         ps = f"{paper:.2f}" if paper is not None else "-"
         print(f"{name:<18} {100 * r['success_once']:>7.2f} +- {100 * r['std_err']:<5.2f}"
               f"{100 * r['success_at_end']:>7.1f} {r['episode_len']:>6.0f}   {ps}")

@@ -204,3 +204,11 @@ def test_sparse_video_recorder_renders_every_kth_step(tmp_path):
     with imageio.get_reader(str(video)) as reader:
         fps, count, first = reader.get_meta_data()["fps"], reader.count_frames(), reader.get_data(0)
     assert fps == pytest.approx(10) and count == 3 and first.shape[:2] == (64, 64)
+
+
+def test_the_eval_table_puts_each_policy_beside_its_paper_row(capsys):
+    """The direct-pose baseline beside the paper's RPDiff, the expert beside the paper's expert."""
+    res = dict(env_id="PhoneOnBase-v1", success_once=0.5, std_err=0.1, success_at_end=0.5, episode_len=100.0)
+    for policy, paper in (("pose", "62.67"), ("expert", "98.67"), ("imagine", "90.67")):
+        R.print_table([res], policy)
+        assert capsys.readouterr().out.rstrip().endswith(paper), policy

@@ -672,6 +672,11 @@ def test_torchrun_ddp_two_processes(tmp_path, toy_pick):
     ckpt = load_checkpoint(tmp_path / "ddp" / "checkpoint.pt")
     assert ckpt["step"] == 4 and ckpt["extra"]["world_size"] == 2
     assert not any(k.startswith("module.") for k in ckpt["model"])
+    # every rank's RNG state is kept, each its own stream, so a resume restores both
+    assert set(ckpt["rng"]) == {"cpu_0", "cpu_1"} and not torch.equal(ckpt["rng"]["cpu_0"], ckpt["rng"]["cpu_1"])
+    subprocess.run([*cmd[:cmd.index("--steps") + 1], "6", *cmd[cmd.index("--steps") + 2:], "--resume"], check=True,
+                   timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert load_checkpoint(tmp_path / "ddp" / "checkpoint.pt")["step"] == 6
 
 
 def test_resume_keeps_the_original_schedule(tmp_path, toy_pick):

@@ -276,6 +276,8 @@ def main(args: Args) -> dict:
         rng = resume.get("rng") or {}
         if f"cpu_{rank}" in rng:
             torch.set_rng_state(rng[f"cpu_{rank}"])
+        else:  # a rank whose state was not saved: a stream of its own, not the one it began the run with
+            torch.manual_seed(args.seed + rank + step * world)
         if resume.get("data_summary", {}).get("files") != summary["files"] and is_main:
             tqdm.write(f"warning: resuming with other data files than {ckpt_path} was trained on")
     train_model: torch.nn.Module = model
@@ -289,10 +291,20 @@ def main(args: Args) -> dict:
     loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, collate_fn=collate,
                         num_workers=args.num_workers, persistent_workers=args.num_workers > 0, drop_last=True)
 
-    def save(final: bool = False) -> None:
+    def rng_states(gather: bool) -> dict:
+        """Each rank's RNG state, so that a resume restores every rank's stream (not rank 0's alone)."""
+        if not dist or not gather:
+            return {f"cpu_{rank}": torch.get_rng_state()}
+        import torch.distributed as tdist
+
+        states = [None] * world
+        tdist.all_gather_object(states, torch.get_rng_state())  # a collective: every rank calls save()
+        return {f"cpu_{r}": state for r, state in enumerate(states)}
+
+    def save(final: bool = False, gather: bool = True) -> None:
+        rng = rng_states(gather)
         if not is_main:
             return
-        rng = {"cpu_0": torch.get_rng_state()}
         extra = {"schedule_steps": schedule,
                  "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "data"},
                  "data": [str(p) for p in args.data], "world_size": world, "loss": float(ema or 0.0)}
@@ -347,7 +359,7 @@ def main(args: Args) -> dict:
                 break
     except KeyboardInterrupt:
         bar.close()
-        save()
+        save(gather=False)  # no collective here: another rank may be gone (its stream restarts from the seed)
         if is_main:
             tqdm.write(f"interrupted at step {step}: {ckpt_path} holds it; continue with --resume", file=sys.stderr)
         raise
