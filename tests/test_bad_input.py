@@ -161,6 +161,8 @@ CASES = [
     ("train-seed-negative", "train --data train.h5 --seed -1 --out new_run", 2, "--seed"),
     ("train-device-gpu", "train --data train.h5 --device gpu --out new_run", 2, "did you mean 'cuda'"),
     ("train-device-bad-index", "train --data train.h5 --device cuda:99 --out new_run", 2, "cuda"),
+    ("train-device-cuda-without-cuda", "train --data train.h5 --device cuda --out new_run", 2, "no CUDA device"),
+    ("pickpart-device-cuda-without-cuda", "eval-pickpart --device cuda", 2, "no CUDA device"),
     ("pickpart-device-typo", "eval-pickpart --device cpuu", 2, "did you mean 'cpu'"),
     ("convert-camera-unknown", "demos convert --traj-path traj.h5 --out new.h5 --cameras bogus_cam", 2,
      "front, left_shoulder, right_shoulder, wrist"),
@@ -234,9 +236,17 @@ def _argv(spec: str, box: Path) -> list[str]:
     return [a.format(box=box, name=box.name) for a in spec.split()]
 
 
+def _has_cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_bad_input(case, box):
     name, spec, status, phrase = case
+    if "without-cuda" in name and _has_cuda():
+        pytest.skip("this machine has CUDA")
     before = snapshot(box)
     t0 = time.time()
     out = subprocess.run([CLI, *_argv(spec, box)], cwd=box, capture_output=True, text=True, timeout=300,
