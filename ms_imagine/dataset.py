@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ms_imagine.frames import flipped, pca_frame
 from ms_imagine.geometry import random_rotations, resample, transform_points, voxel_downsample
 
 __all__ = [
@@ -222,12 +223,10 @@ def merge_training_sets(inputs: Sequence[str | os.PathLike], out: str | os.PathL
 
 
 def dense_frame(xyz: torch.Tensor) -> torch.Tensor:
-    """(n, 3) centred points -> (3, 3) float32 PCA frame (ms_imagine.policy.frames.pca_frame) of all of them.
+    """(n, 3) centred points -> (3, 3) float32 PCA frame (ms_imagine.frames.pca_frame) of all of them.
 
     Computed on the whole voxelised cloud rather than on the few points the encoder sees, so that the frame does not
     flip between random draws of those points."""
-    from ms_imagine.policy.frames import pca_frame  # lazy: the policy package imports this module
-
     return pca_frame(xyz.double()[None])[1][0].float()
 
 
@@ -380,8 +379,6 @@ class ImagineDataset(Dataset):
         xyz = (p[:, :3] - c) @ rotation.T
         frame = dense_frame((cloud[voxel_rows, :3] - c) @ rotation.T)
         if self.augment and self.frame_flips:
-            from ms_imagine.policy.frames import flipped  # lazy: the policy package imports this module
-
             frame = flipped(frame, int(torch.randint(4, ())))
         return torch.cat([xyz, p[:, 3:]], 1).float(), rows, frame
 

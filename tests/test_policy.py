@@ -30,7 +30,7 @@ from ms_imagine.policy import (CheckpointError, ClipUnavailableError, ConfigMism
                                save_checkpoint)
 from ms_imagine.policy.actions import fit_parts, pick_pose_world, place_motion_world, translation
 from ms_imagine.policy.encoders import PointEncoder
-from ms_imagine.policy.frames import pca_frame
+from ms_imagine.frames import pca_frame
 from ms_imagine.policy.language import ClipTextEncoder, HashedTextEncoder, LanguageEncoder
 from ms_imagine.policy.pvcnn import devoxelize, voxelize
 from ms_imagine.policy.train import Args, main as train_main
@@ -144,7 +144,7 @@ def test_encoder_shapes_permutation_and_invariance(preset, frame):
 def test_learned_alignment_is_a_rotation_and_keeps_invariance():
     """encoder_align: the T-Net's output is a proper rotation (the identity at initialisation, something else once its
     head has weights), and the encoder stays invariant to rotating and translating the input."""
-    from ms_imagine.policy.frames import to_canonical
+    from ms_imagine.frames import to_canonical
 
     cfg = tiny("cpu", encoder_frame="pca", encoder_align=True)
     torch.manual_seed(0)
@@ -480,7 +480,7 @@ def test_place_target_in_the_placement_frame(toy_place):
 def test_frame_flips_draw_proper_flipped_frames_and_targets_follow(toy_place):
     """frame_flips: each draw's PCA frame is the unflipped one times one of the four proper sign flips, all four
     occur, and the placement-frame target is expressed in the flipped frame."""
-    from ms_imagine.policy.frames import SIGN_FLIPS
+    from ms_imagine.frames import SIGN_FLIPS
 
     plain = ImagineDataset(toy_place, "place", 64, place_frame="placement")
     flips = ImagineDataset(toy_place, "place", 64, place_frame="placement", frame_flips=True)

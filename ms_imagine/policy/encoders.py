@@ -9,14 +9,18 @@ Both are permutation-equivariant: permuting the input points permutes the output
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 from torch import nn
 
-from .config import ImagineConfig
-from .frames import to_canonical
-from .pvcnn import PVCNNEncoder
+from ms_imagine.frames import rotation_from_6d, to_canonical
 
-__all__ = ["PointNetEncoder", "PointEncoder", "RotationAlign", "rotation_from_6d", "COORD_SCALE"]
+from .config import ImagineConfig
+from .pvcnn import PVCNNEncoder
+from .vn import VNFrame
+
+__all__ = ["PointNetEncoder", "PointEncoder", "RotationAlign", "COORD_SCALE", "KINDS", "encoder_frames"]
 
 COORD_SCALE = 10.0  # network inputs are xyz / 0.1 m, so a tabletop object's coordinates are O(1)
 
@@ -45,11 +49,18 @@ class PointNetEncoder(nn.Module):
         return self.head(torch.cat([h, g.expand(-1, h.shape[1], -1)], dim=-1))
 
 
-def rotation_from_6d(a: torch.Tensor) -> torch.Tensor:
-    """(..., 6) -> (..., 3, 3) rotations: Gram-Schmidt on the two 3-vectors, the columns b1, b2, b1 x b2."""
-    b1 = nn.functional.normalize(a[..., :3], dim=-1)
-    b2 = nn.functional.normalize(a[..., 3:] - (b1 * a[..., 3:]).sum(-1, keepdim=True) * b1, dim=-1)
-    return torch.stack([b1, b2, torch.linalg.cross(b1, b2)], dim=-1)
+KINDS = ("pick", "place")  # the two generative models: the picker and the placer
+
+
+def encoder_frames(model: nn.Module, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str], frames):
+    """The frames each of a model's encoders takes (None: the encoder computes its own, or has none), after checking
+    that the batch sizes agree.  frames: (frame_a, frame_b) from preprocessing, or None."""
+    if pa.shape[0] != pb.shape[0] or len(texts) != pa.shape[0]:
+        raise ValueError(f"batch sizes differ: pa {pa.shape[0]}, pb {pb.shape[0]}, texts {len(texts)}")
+    if frames is None or model.cfg.encoder_frame == "none":
+        return None, None
+    fa, fb = frames
+    return (fa if model.phi_a.frame == model.cfg.encoder_frame else None), fb
 
 
 class RotationAlign(nn.Module):
@@ -85,8 +96,6 @@ class PointEncoder(nn.Module):
         self.skip = nn.Linear(in_ch, cfg.feat_dim)
         self.align = RotationAlign(in_ch) if cfg.encoder_align and self.frame == "pca" else None
         if self.frame == "vn":
-            from .vn import VNFrame  # (vn builds on this module's rotation_from_6d)
-
             self.vn_frame = VNFrame(cfg.vn_channels)
 
     def learned_frame(self, xyz: torch.Tensor) -> torch.Tensor:

@@ -20,25 +20,12 @@ import torch
 from torch import nn
 
 from .config import ImagineConfig
-from .encoders import PointEncoder
+from .encoders import KINDS, PointEncoder, encoder_frames
 from .generator import make_generator
 from .language import LanguageEncoder
+from .pose import PoseModel
 
-__all__ = ["ImaginationModel", "KINDS", "make_model", "encoder_frames"]
-
-KINDS = ("pick", "place")
-
-
-def encoder_frames(model: nn.Module, pa: torch.Tensor, pb: torch.Tensor, texts: Sequence[str], frames):
-    """The frames each of a model's encoders takes (None: the encoder computes its own, or has none), after checking
-    that the batch sizes agree.  frames: (frame_a, frame_b) from preprocessing, or None."""
-    if pa.shape[0] != pb.shape[0] or len(texts) != pa.shape[0]:
-        raise ValueError(f"batch sizes differ: pa {pa.shape[0]}, pb {pb.shape[0]}, texts {len(texts)}")
-    if frames is None or model.cfg.encoder_frame == "none":
-        return None, None
-    fa, fb = frames
-    return (fa if model.phi_a.frame == model.cfg.encoder_frame else None), fb
-
+__all__ = ["ImaginationModel", "make_model"]
 
 class ImaginationModel(nn.Module):
     """One generative model f_gen (a picker or a placer)."""
@@ -147,7 +134,5 @@ class ImaginationModel(nn.Module):
 def make_model(cfg: ImagineConfig, kind: str) -> nn.Module:
     """The model a config describes: an ImaginationModel (predicts "points") or the pose baseline (predicts "pose")."""
     if cfg.predicts == "pose":
-        from .pose import PoseModel
-
         return PoseModel(cfg, kind)
     return ImaginationModel(cfg, kind)

@@ -25,7 +25,7 @@ from ms_imagine.geometry import METRES_PER_RADIAN, invert_transform, rigid_fit, 
 
 from .actions import pick_pose_world, place_motion_world, place_tcp_world, translation
 from .checkpoint import load_checkpoint, model_from_checkpoint
-from .frames import SIGN_FLIPS, flipped
+from ms_imagine.frames import SIGN_FLIPS, flipped
 from .model import ImaginationModel
 
 __all__ = ["Imagination", "Policy", "auto_device"]

@@ -26,10 +26,9 @@ from torch import nn
 from ms_imagine.geometry import random_rotations, rigid_fit, so3_exp, so3_log
 
 from .config import ImagineConfig
-from .encoders import COORD_SCALE, PointEncoder
+from .encoders import COORD_SCALE, KINDS, PointEncoder, encoder_frames
 from .generator import TimeEmbedding
 from .language import LanguageEncoder
-from .model import KINDS, encoder_frames
 
 __all__ = ["PoseModel"]
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .encoders import rotation_from_6d
+from ms_imagine.frames import rotation_from_6d
 
 __all__ = ["VNLinear", "VNLeakyReLU", "VNFrame"]
 

@@ -1,4 +1,5 @@
-"""Canonical PCA frames: the rotation-invariant input of the cpu config's encoders.
+"""Canonical frames: the PCA frame (the rotation-invariant input of the cpu config's encoders) and the rotation a
+network's 6-d output stands for.
 
 For a cloud X (N, 3) with centroid c and covariance eigenvectors e1, e2, e3 (eigenvalues descending), the frame
 E = [s1 e1, s2 e2, s3 e3] with s_i = sign(sum_k ((x_k - c) . e_i)^3) (the third moment along the axis) read on
@@ -13,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["pca_frame", "to_canonical", "SIGN_FLIPS", "flipped"]
+__all__ = ["pca_frame", "to_canonical", "SIGN_FLIPS", "flipped", "rotation_from_6d"]
 
 # The proper sign changes of a PCA frame's axes: the frame set that frame averaging (Puny et al. 2022) runs over when
 # the third-moment signs are unreliable.  Index 0 is the identity.
@@ -64,3 +65,10 @@ def to_canonical(xyz: torch.Tensor) -> torch.Tensor:
     """(B, N, 3) -> (B, N, 3) coordinates in the cloud's own PCA frame (invariant to rotating / translating xyz)."""
     c, frame = pca_frame(xyz)
     return (xyz - c.unsqueeze(-2)) @ frame
+
+
+def rotation_from_6d(a: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3) rotations: Gram-Schmidt on the two 3-vectors, the columns b1, b2, b1 x b2."""
+    b1 = torch.nn.functional.normalize(a[..., :3], dim=-1)
+    b2 = torch.nn.functional.normalize(a[..., 3:] - (b1 * a[..., 3:]).sum(-1, keepdim=True) * b1, dim=-1)
+    return torch.stack([b1, b2, torch.linalg.cross(b1, b2)], dim=-1)
