@@ -192,8 +192,9 @@ def file_observations(path: str, runs: int) -> Iterator[Observation]:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def checkpoint_paths(root: Optional[str], kinds) -> dict[str, Path]:
-    from ms_imagine.eval.run import checkpoint_paths as in_folder, shipped_models
+def pickpart_checkpoints(root: Optional[str], kinds) -> dict[str, Path]:
+    """{kind: checkpoint} of --checkpoint, else of PickPart-v1's shipped models."""
+    from ms_imagine.eval.loading import checkpoint_paths as in_folder, shipped_models
 
     folder = Path(root) if root else shipped_models(ENV_ID)  # PickPart-v1's MODELS
     if folder is None or not folder.is_dir():
@@ -327,12 +328,12 @@ def main(args: Args) -> int:
     if args.data is not None:
         input_file("--data", args.data)
     if args.json is not None:
-        from ms_imagine.eval.run import input_paths, shipped_models
+        from ms_imagine.eval.loading import input_paths, shipped_models
 
         models = [args.checkpoint or shipped_models(ENV_ID)]
         output_file("--json", args.json, inputs=[args.data, *input_paths(m for m in models if m is not None)])
     try:
-        paths = checkpoint_paths(args.checkpoint, kinds)
+        paths = pickpart_checkpoints(args.checkpoint, kinds)
         policy = Policy.from_checkpoints(pick=paths.get("pick"), place=paths.get("place"), seed=args.seed,
                                          device=args.device)
     except (FileNotFoundError, CheckpointError, ValueError) as e:
@@ -375,7 +376,7 @@ def main(args: Args) -> int:
             "checkpoints": {k: str(v) for k, v in paths.items()},
             "seconds": wall,
         }
-        from ms_imagine.eval.run import write_json
+        from ms_imagine.usage import write_json
 
         write_json(args.json, payload)
         print(f"wrote {args.json}")

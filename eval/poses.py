@@ -78,13 +78,13 @@ def pose_errors(T_pred: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> d
 
 
 def _uses_demos(args: Args) -> bool:
-    from ms_imagine.eval.run import uses_demo_set
+    from ms_imagine.eval.loading import uses_demo_set
 
     return uses_demo_set(args.policy, args.refine, args.refine_metric, "--demos", args.demos, args.refine_average)
 
 
 def _policy(args: Args, env_ids: list[str]):
-    from ms_imagine.eval.run import check_demos_cover, demo_policy, load_policy, model_folders
+    from ms_imagine.eval.loading import check_demos_cover, demo_policy, load_policy, model_folders
 
     demos = demo_policy("--demos", args.demos) if _uses_demos(args) else None
     if demos is not None:
@@ -135,7 +135,7 @@ def main(args: Args) -> int:
     seed_range("--seed", args.seed)
     _uses_demos(args)
     if args.json is not None:
-        from ms_imagine.eval.run import CHECKPOINT_DIR, input_paths
+        from ms_imagine.eval.loading import CHECKPOINT_DIR, input_paths
 
         models = [args.checkpoint] if args.checkpoint else [d for d in CHECKPOINT_DIR.iterdir() if d.is_dir()]
         output_file("--json", args.json, inputs=[args.data, args.demos, *input_paths(models)])
@@ -173,7 +173,7 @@ def main(args: Args) -> int:
               f"of the mean rotation {v['rot_deg']:.1f} deg")
     print(f"{len(rows)} key-frames in {time.time() - t0:.0f} s ({np.mean([r['seconds'] for r in rows]):.2f} s each)")
     if args.json is not None:
-        from ms_imagine.eval.run import write_json
+        from ms_imagine.usage import write_json
 
         write_json(args.json, dict(policy=args.policy, data=args.data, checkpoint=args.checkpoint, demos=args.demos,
                                    refine=args.refine, candidates=args.candidates, summary=summary, criteria=criteria,

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 
 __all__ = ["UsageError", "INTERRUPTED", "STDOUT_CLOSED", "SEED_MAX", "at_least", "seed_range", "choice", "did_you_mean",
-           "torch_device", "file_name", "input_file", "input_files", "output_file", "output_dir", "not_an_input",
+           "torch_device", "file_name", "input_file", "input_files", "output_file", "output_dir", "not_an_input", "write_json",
            "run", "cli_args", "catch_interrupts", "raise_if_interrupted"]
 
 INTERRUPTED = 130  # the shell's exit status for SIGINT
@@ -219,6 +219,17 @@ def output_dir(flag: str, path) -> Path:
         raise UsageError(f"{flag} {p}: is a file, not a folder")
     _writable_dir(flag, p)
     return p
+
+
+def write_json(path, data) -> None:
+    """Write ``data`` as JSON, atomically (a reader sees the old file or the new one, never half of one)."""
+    import json
+
+    p = _path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, p)
 
 
 def _remove_empty_created() -> None:

@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from ms_imagine.eval import loading as L
 from ms_imagine.eval import run as R
 from ms_imagine.usage import UsageError
 
@@ -73,7 +74,7 @@ def test_refine_auto_snaps_the_shipped_models_to_their_demos():
     --refine none are not; --data chooses the demos."""
     from pathlib import Path
 
-    shipped = str(R.CHECKPOINT_DIR / "rlbench" / R.SHIPPED_DEMOS)
+    shipped = str(L.CHECKPOINT_DIR / "rlbench" / L.SHIPPED_DEMOS)
 
     def resolved(**kw):
         args = R.Args(**kw)
@@ -83,7 +84,7 @@ def test_refine_auto_snaps_the_shipped_models_to_their_demos():
     assert set(resolved(env_id="rlbench").values()) == {("demos", shipped)}
     every = resolved(env_id="all")
     for env_id, (refine, data) in every.items():
-        demos = R.shipped_models(env_id) / R.SHIPPED_DEMOS
+        demos = L.shipped_models(env_id) / L.SHIPPED_DEMOS
         assert (refine, data) == (("demos", str(demos)) if demos.is_file() else ("none", None)), env_id
         assert every[env_id] == resolved(env_id=env_id)[env_id]  # a task set does not change a task's policy
     assert resolved(env_id="PickPart-v1") == {"PickPart-v1": ("none", None)}  # its models ship no demos
@@ -101,10 +102,10 @@ def test_the_shipped_demos_are_the_shipped_models_training_set():
     from ms_imagine.dataset import KIND_GROUPS, read_training_set
     from ms_imagine.policy.policy import Policy
 
-    folders = [f for f in sorted(R.CHECKPOINT_DIR.iterdir()) if (f / R.SHIPPED_DEMOS).is_file()]
-    assert R.CHECKPOINT_DIR / "rlbench" in folders
+    folders = [f for f in sorted(L.CHECKPOINT_DIR.iterdir()) if (f / L.SHIPPED_DEMOS).is_file()]
+    assert L.CHECKPOINT_DIR / "rlbench" in folders
     for folder in folders:
-        samples, _ = read_training_set(folder / R.SHIPPED_DEMOS)
+        samples, _ = read_training_set(folder / L.SHIPPED_DEMOS)
         models = Policy.from_checkpoints(pick=folder / "pick.pt", place=folder / "place.pt")
         for kind, info in models.info.items():
             ours = [s for s in samples if s.kind in KIND_GROUPS[kind]]

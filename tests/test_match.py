@@ -299,10 +299,11 @@ def test_the_agent_tells_which_way_the_grasp_settled_from_one_look(truth):
 
 def test_eval_refine_demos_needs_the_demos(tmp_path):
     from ms_imagine.eval import poses as E
+    from ms_imagine.eval import loading as L
     from ms_imagine.eval import run as R
     from ms_imagine.usage import UsageError
 
-    own = str(R.CHECKPOINT_DIR / "rlbench")  # as --checkpoint: a user's models, whose demos eval does not know
+    own = str(L.CHECKPOINT_DIR / "rlbench")  # as --checkpoint: a user's models, whose demos eval does not know
     with pytest.raises(UsageError, match="--refine demos needs --data"):
         R.main(R.Args(env_id="PhoneOnBase-v1", checkpoint=own, refine="demos", num_episodes=1, quiet=True))
     with pytest.raises(UsageError, match="--data is for --policy match or --refine demos"):

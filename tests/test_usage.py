@@ -64,7 +64,7 @@ def test_eval_flags_of_another_policy_are_refused():
 
 def test_every_declared_model_folder_is_shipped():
     """A task's MODELS names a folder of ms_imagine/checkpoints with both models, which load as its eval default."""
-    from ms_imagine.eval.run import CHECKPOINT_DIR, shipped_models
+    from ms_imagine.eval.loading import CHECKPOINT_DIR, shipped_models
     from ms_imagine.tasks.registry import task_class, task_ids
 
     declared = {e: task_class(e).MODELS for e in task_ids() if task_class(e).MODELS}
@@ -91,7 +91,7 @@ def test_missing_and_unreadable_inputs_are_one_line(tmp_path, phone_training_set
 
 
 def test_pick_and_place_checkpoints_swapped(tmp_path):
-    from ms_imagine.eval.run import CHECKPOINT_DIR
+    from ms_imagine.eval.loading import CHECKPOINT_DIR
 
     ck = tmp_path / "swapped"
     ck.mkdir()
@@ -201,22 +201,36 @@ def test_a_ctrl_c_swallowed_by_a_finaliser_is_raised_at_the_next_check():
 
 
 # ---------------------------------------------------------------------------------------------------- names, help
+HEAVY = ("torch", "sapien", "mani_skill", "mplib", "h5py", "matplotlib")  # what would make --help slow to start
+
+
+def heavy_imports_of(*argv: str) -> list[str]:
+    """The heavy modules ``ms-imagine ARGV`` imports (in a fresh interpreter; its stdout is discarded). Help stays
+    fast because it imports none of them: a property, where a wall-clock limit would fail on a busy machine."""
+    script = ("import sys\nfrom ms_imagine.cli import main\nsys.stdout = open('/dev/null', 'w')\n"
+              f"status = main({list(argv)!r})\n"
+              f"print(status, *[m for m in {HEAVY!r} if m in sys.modules], file=sys.stderr)")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    status, *heavy = out.stderr.split()
+    assert status == "0", out.stderr
+    return heavy
+
+
 def test_help_is_one_line_per_command_and_fast():
-    t0 = time.time()
     out = run("--help")
-    assert time.time() - t0 < 2.0
     from ms_imagine.cli import COMMANDS
 
     lines = [line for line in out.stdout.splitlines() if line.startswith("  ")]
     assert len(lines) == len(COMMANDS) and all(len(line.split()) > 3 for line in lines)
+    assert heavy_imports_of("--help") == []
 
 
-@pytest.mark.parametrize("command", ["train", "eval", "demos generate", "demos convert", "eval-pickpart", "tasks"])
+@pytest.mark.parametrize("command", ["train", "eval", "demos generate", "demos convert", "eval-pickpart", "tasks",
+                                     "eval-poses", "report", "quickstart"])
 def test_subcommand_help_starts_fast(command):
-    t0 = time.time()
     out = run(*command.split(), "--help")
     assert out.returncode == 0, out.stderr
-    assert time.time() - t0 < 2.0
+    assert heavy_imports_of(*command.split(), "--help") == []
 
 
 def test_demos_lists_its_subcommands():

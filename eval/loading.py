@@ -1,0 +1,147 @@
+"""What the evaluation commands load, and the checks on it: the model folders (a --checkpoint or each task's shipped
+models), the policies they hold, and the demo sets a policy registers to. `ms-imagine eval`, `eval-poses` and
+`eval-pickpart` import it; user mistakes are UsageErrors, before any work.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+from ms_imagine.usage import UsageError, input_file
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints"
+
+
+def checkpoint_paths(checkpoint: str | Path, kinds=("pick", "place"), required: bool = True) -> dict[str, Path]:
+    """{kind: its checkpoint} in a folder: KIND.pt or a KIND/ training folder.  A kind that is missing is a
+    FileNotFoundError, unless not `required` (then it is left out)."""
+    root = Path(checkpoint)
+    found = {}
+    for kind in kinds:
+        for cand in (root / f"{kind}.pt", root / kind):
+            if cand.exists():
+                found[kind] = cand
+                break
+        else:
+            if required:
+                raise FileNotFoundError(f"no {kind} checkpoint in {root} (expected {kind}.pt or a {kind}/ training "
+                                        f"folder)")
+    if not found:
+        raise FileNotFoundError(f"no {' or '.join(kinds)} checkpoint in {root}")
+    return found
+
+
+POLICY_PREDICTS = {"imagine": "points", "pose": "pose"}  # --policy -> the models' ImagineConfig.predicts
+
+
+def shipped_models(env_id: str, policy: str = "imagine") -> Optional[Path]:
+    """The folder of a task's shipped models for --policy imagine or pose (ms_imagine/checkpoints/MODELS, or
+    MODELS_pose, the task's MODELS attribute); None where none is shipped."""
+    from ms_imagine.tasks.registry import task_class
+
+    try:
+        name = task_class(env_id).MODELS
+    except KeyError:  # a task this package does not have
+        return None
+    if name is None:
+        return None
+    folder = CHECKPOINT_DIR / (name if policy == "imagine" else f"{name}_pose")
+    return folder if folder.is_dir() else None
+
+
+SHIPPED_DEMOS = "demos.h5"  # in a shipped model folder: the training set its models were trained on
+
+
+def model_folders(checkpoint: Optional[str], env_ids: list[str], policy: str) -> dict[str, str]:
+    """{env id: the model folder it is evaluated with}: --checkpoint for every task, else each task's shipped
+    models; a task with none is a UsageError (before any work)."""
+    if checkpoint is not None:
+        return {e: checkpoint for e in env_ids}
+    found = {e: shipped_models(e, policy) for e in env_ids}
+    missing = [e for e, f in found.items() if f is None]
+    if missing:
+        raise UsageError(f"--checkpoint: no shipped --policy {policy} models for {', '.join(missing)}; pass "
+                         f"--checkpoint DIR (the pick and place models of `ms-imagine train"
+                         f"{' --predicts pose' if policy == 'pose' else ''}`)")
+    return {e: str(f) for e, f in found.items()}
+
+
+def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine: str = "none",
+                policy: str = "imagine", required: bool = True, demos=None, refine_metric: str = "pose",
+                refine_average: bool = False):
+    """The pick + place Policy of a checkpoint folder (not `required`: whichever of the two it holds); an unreadable
+    or mismatched checkpoint, or models of another --policy, is a UsageError. refine "demos": the Policy snapped to
+    the MatchPolicy ``demos`` (ms_imagine.policy.demo_refine)."""
+    from ms_imagine.policy.checkpoint import CheckpointError
+    from ms_imagine.policy.policy import Policy
+
+    try:
+        paths = checkpoint_paths(checkpoint, required=required)
+        loaded = Policy.from_checkpoints(pick=paths.get("pick"), place=paths.get("place"), seed=seed, steps=steps,
+                                         refine="none" if refine == "demos" else refine)
+    except FileNotFoundError as e:
+        raise UsageError(f"--checkpoint: {e}") from None
+    except (CheckpointError, ValueError) as e:  # not a checkpoint, a pick model where the place one belongs, ...
+        raise UsageError(f"--checkpoint: {e}") from None
+    want = POLICY_PREDICTS[policy]
+    for kind, info in loaded.info.items():
+        predicts = info["config"].get("predicts", "points")
+        if predicts != want:
+            other = next(k for k, v in POLICY_PREDICTS.items() if v == predicts)
+            raise UsageError(f"--checkpoint: {info['path']} is a {other!r} model (it predicts {predicts!r}); "
+                             f"--policy {policy} needs {want!r} models")
+    if refine == "demos":
+        from ms_imagine.policy.demo_refine import DemoRefinedPolicy
+
+        return DemoRefinedPolicy(loaded, demos, metric=refine_metric, average=refine_average)
+    return loaded
+
+
+def uses_demo_set(policy: str, refine: str, refine_metric: str, flag: str, path: Optional[str],
+                  refine_average: bool = False) -> bool:
+    """Whether the policy registers to the demo set of ``flag`` (--policy match, --refine demos); a demo-set flag
+    that does not fit the policy, or a missing one, is a UsageError (eval's --data, eval-poses' --demos)."""
+    for name, used in (("--refine-metric", refine_metric != "pose"), ("--refine-average", refine_average)):
+        if used and refine != "demos":
+            raise UsageError(f"{name} is for --refine demos; this is --refine {refine}")
+    if refine == "demos" and policy != "imagine":
+        raise UsageError(f"--refine demos is for --policy imagine; this is --policy {policy}")
+    uses = policy == "match" or refine == "demos"
+    if path is not None and not uses:
+        raise UsageError(f"{flag} is for --policy match or --refine demos; this is --policy {policy}")
+    if uses and path is None:
+        raise UsageError(f"{'--policy match' if policy == 'match' else '--refine demos'} needs {flag} (a training "
+                         f"set from `ms-imagine demos convert`)")
+    return uses
+
+
+def demo_policy(flag: str, path: str):
+    """The MatchPolicy of the training set at ``path`` (the --policy match baseline, and --refine demos); a missing
+    or unreadable file is a UsageError naming ``flag``."""
+    from ms_imagine.dataset import TrainingSetError
+    from ms_imagine.policy.match import MatchPolicy
+
+    try:
+        return MatchPolicy.from_training_set(input_file(flag, path))
+    except TrainingSetError as e:
+        raise UsageError(f"{flag}: {e}") from None
+
+
+def check_demos_cover(flag: str, path: str, demos, env_ids) -> None:
+    """A demo set that has no demos of a task cannot serve it (a match or refinement would find nothing)."""
+    missing = [e for e in env_ids if e not in demos.env_ids]
+    if missing:
+        raise UsageError(f"{flag} {path} has no demos of {', '.join(missing)} (it holds {', '.join(demos.env_ids)}); "
+                         f"give a training set with demos of every task evaluated")
+
+
+def input_paths(folders) -> list[Path]:
+    """The checkpoint files of model folders (KIND.pt, or the files of a KIND/ training folder)."""
+    out = []
+    for folder in folders:
+        for kind in ("pick", "place"):
+            for cand in (Path(folder) / f"{kind}.pt", Path(folder) / kind):
+                out += [cand] if cand.is_file() else sorted(q for q in cand.glob("*") if q.is_file())
+        out.append(Path(folder) / SHIPPED_DEMOS)
+    return out
