@@ -37,7 +37,7 @@ from typing import Annotated, Optional
 
 import tyro
 
-from ms_imagine.usage import UsageError, input_file, not_an_input, output_file, run
+from ms_imagine.usage import UsageError, file_key, input_file, not_an_input, output_file, run
 
 __all__ = ["Args", "main", "markdown_table", "Evaluation", "load_results", "tables", "update_blocks"]
 
@@ -105,7 +105,7 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
     """The evaluations and pick-part results under the given files / folders (see the module docstring)."""
     groups: dict[tuple, Evaluation] = {}
     pickpart: dict[str, dict] = {}
-    seen: dict[str, Path] = {}
+    seen: dict[tuple, Path] = {}
     for item in map(Path, given):
         if not item.exists():
             raise UsageError(f"results: {item}: no such file or folder")
@@ -116,10 +116,9 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
         else:
             found = [item]
         for path in found:
-            if os.path.realpath(path) in seen:  # a file given twice, or in a folder given too
-                raise UsageError(f"results: {path} given twice (also as {seen[os.path.realpath(path)]}); give each "
-                                 f"once")
-            seen[os.path.realpath(path)] = path
+            if file_key(path) in seen:  # a file given twice, or in a folder given too
+                raise UsageError(f"results: {path} given twice (also as {seen[file_key(path)]}); give each once")
+            seen[file_key(path)] = path
             data = _read(path)
             kind = _kind(data)
             if kind is None:

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 
 __all__ = ["UsageError", "INTERRUPTED", "STDOUT_CLOSED", "SEED_MAX", "at_least", "seed_range", "choice", "did_you_mean",
-           "torch_device", "file_name", "input_file", "input_files", "output_file", "output_dir", "not_an_input", "write_json",
+           "torch_device", "file_name", "input_file", "input_files", "file_key", "output_file", "output_dir", "not_an_input", "write_json",
            "run", "cli_args", "catch_interrupts", "raise_if_interrupted"]
 
 INTERRUPTED = 130  # the shell's exit status for SIGINT
@@ -152,9 +152,9 @@ def input_files(flag: str, paths: Iterable, required: bool = True) -> list[Path]
     files = [input_file(flag, p) for p in paths]
     if required and not files:
         raise UsageError(f"{flag} is required (give it once per file)")
-    seen: dict[str, Path] = {}
+    seen: dict[tuple, Path] = {}
     for f in files:
-        key = os.path.realpath(f)
+        key = file_key(f)
         if key in seen:
             same = "" if str(seen[key]) == str(f) else f" (as {seen[key]})"
             raise UsageError(f"{flag} {f}: given twice{same}; give each file once")
@@ -162,13 +162,18 @@ def input_files(flag: str, paths: Iterable, required: bool = True) -> list[Path]
     return files
 
 
-def _same_file(a: Path, b: Path) -> bool:
-    if os.path.realpath(a) == os.path.realpath(b):
-        return True
+def file_key(path) -> tuple:
+    """What names one file whatever its spelling, symlink or hard link: (device, inode) where it exists, else its
+    resolved path."""
     try:
-        return a.exists() and b.exists() and os.path.samefile(a, b)  # a hard link
+        st = os.stat(path)
+        return (st.st_dev, st.st_ino)
     except OSError:
-        return False
+        return (os.path.realpath(path),)
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    return file_key(a) == file_key(b)
 
 
 def not_an_input(flag: str, out, inputs: Iterable) -> None:

@@ -128,6 +128,8 @@ CASES = [
     ("convert-traj-twice", "demos convert --traj-path traj.h5 --traj-path traj.h5 --out new.h5", 2, "given twice"),
     ("convert-traj-twice-by-link", "demos convert --traj-path traj.h5 --traj-path traj_link.h5 --out new.h5", 2,
      "given twice"),
+    ("convert-traj-twice-by-hardlink", "demos convert --traj-path traj.h5 --traj-path traj_hard.h5 --out new.h5", 2,
+     "given twice"),
     ("convert-traj-missing", "demos convert --traj-path none.h5 --out new.h5", 2, "no such file"),
     ("convert-traj-not-hdf5", "demos convert --traj-path garbage.h5 --out new.h5", 2, "missing"),
     ("train-no-data", "train --out new_run", 2, "--data is required"),
