@@ -130,14 +130,16 @@ def demo_policy(flag: str, path: str):
 
 def check_demos_cover(flag: str, path: str, demos, env_ids) -> None:
     """A demo set that has no demos of a task cannot serve it (a match or refinement would find nothing)."""
-    missing = [e for e in env_ids if e not in demos.env_ids]
+    held = demos.env_ids
+    missing = [e for e in env_ids if e not in held]
     if missing:
-        raise UsageError(f"{flag} {path} has no demos of {', '.join(missing)} (it holds {', '.join(demos.env_ids)}); "
+        raise UsageError(f"{flag} {path} has no demos of {', '.join(missing)} (it holds {', '.join(held)}); "
                          f"give a training set with demos of every task evaluated")
 
 
 def input_paths(folders) -> list[Path]:
-    """The checkpoint files of model folders (KIND.pt, or the files of a KIND/ training folder)."""
+    """The files an evaluation reads from model folders: KIND.pt or the files of a KIND/ training folder, and the
+    demo set beside them (whether or not it is there yet: an output written there would pass for it)."""
     out = []
     for folder in folders:
         for kind in ("pick", "place"):

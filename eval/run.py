@@ -367,19 +367,19 @@ def main(args: Args) -> int:
             if args.json is not None and os.path.realpath(folder) == os.path.realpath(args.json):
                 raise UsageError(f"{flag} {folder} is the --json file; give a folder of its own")
             output_dir(flag, folder)
-    # deterministic: one MatchPolicy per demo set serves every run and every task of it
-    demo_sets = {path: demo_policy("--data", path)
-                 for path in dict.fromkeys(a.data for e, a in tasks.items() if uses_demos[e])}
+    # a task has a demo set exactly where its policy registers to one (uses_demo_set); deterministic, one
+    # MatchPolicy per demo set serves every run and every task of it
+    demo_sets = {path: demo_policy("--data", path) for path in data_paths}
     for path, demos in demo_sets.items():
-        check_demos_cover("--data", path, demos, [e for e, a in tasks.items() if uses_demos[e] and a.data == path])
+        check_demos_cover("--data", path, demos, [e for e, a in tasks.items() if a.data == path])
     policies: dict[str, list] = {}  # env id -> one policy per run
     loaded: dict[tuple, list] = {}  # (model folder, refine, demo set) -> one policy per run
     for e, a in tasks.items():
-        demos = demo_sets.get(a.data) if uses_demos[e] else None
+        demos = demo_sets.get(a.data)
         if a.policy == "match":
             policies[e] = [demos] * a.runs
         elif e in folders:
-            key = (folders[e], a.refine, a.data if demos is not None else None)
+            key = (folders[e], a.refine, a.data)
             if key not in loaded:
                 loaded[key] = [load_policy(folders[e], a.policy_seed + r, a.flow_steps, a.refine, a.policy,
                                            demos=demos, refine_metric=a.refine_metric,

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import os
 import re
 import signal
@@ -35,9 +36,9 @@ import threading
 from pathlib import Path
 from typing import Callable, Iterable, Optional
 
-__all__ = ["UsageError", "INTERRUPTED", "STDOUT_CLOSED", "SEED_MAX", "at_least", "seed_range", "choice", "did_you_mean",
-           "torch_device", "file_name", "input_file", "input_files", "file_key", "output_file", "output_dir", "not_an_input", "write_json",
-           "run", "cli_args", "catch_interrupts", "raise_if_interrupted"]
+__all__ = ["UsageError", "INTERRUPTED", "STDOUT_CLOSED", "SEED_MAX", "at_least", "seed_range", "choice",
+           "did_you_mean", "torch_device", "file_name", "input_file", "input_files", "file_key", "output_file",
+           "output_dir", "not_an_input", "write_json", "run", "cli_args", "catch_interrupts", "raise_if_interrupted"]
 
 INTERRUPTED = 130  # the shell's exit status for SIGINT
 STDOUT_CLOSED = 141  # the shell's for SIGPIPE: the reader of stdout went away
@@ -172,16 +173,12 @@ def file_key(path) -> tuple:
         return (os.path.realpath(path),)
 
 
-def _same_file(a: Path, b: Path) -> bool:
-    return file_key(a) == file_key(b)
-
-
 def not_an_input(flag: str, out, inputs: Iterable) -> None:
     """An output that is one of the command's inputs (by any spelling or link) is refused, whatever --overwrite
     says: writing it would destroy the input."""
     out = _path(out)
     for p in inputs:
-        if p is not None and _same_file(out, _path(p)):
+        if p is not None and file_key(out) == file_key(_path(p)):
             raise UsageError(f"{flag} {out} is also an input ({p}); writing it would destroy that input, so choose "
                              f"another {flag}")
 
@@ -228,8 +225,6 @@ def output_dir(flag: str, path) -> Path:
 
 def write_json(path, data) -> None:
     """Write ``data`` as JSON, atomically (a reader sees the old file or the new one, never half of one)."""
-    import json
-
     p = _path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
