@@ -8,9 +8,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
+import ms_imagine
 from ms_imagine.usage import UsageError, input_file
 
-CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints"
+# the package's own folder, so the path holds in a source checkout and in an installed wheel alike
+CHECKPOINT_DIR = Path(ms_imagine.__file__).resolve().parent / "checkpoints"
 
 
 def checkpoint_paths(checkpoint: str | Path, kinds=("pick", "place"), required: bool = True) -> dict[str, Path]:
