@@ -1,40 +1,29 @@
-"""Key-frame agents for the ManiSkill evaluation loop.
+"""The agent that runs a key-frame policy (ms_imagine.policies.KeyframePolicy) in the ManiSkill evaluation loop.
 
 An agent runs one episode on an env that was just reset: it decides the key-frame TCP poses, and
-ms_imagine.execution.runner.run_keyframes executes them, the same function for every agent and for the demo expert
-(with the task's EXEC_CONFIG). The evaluation loop only calls `agent.run_episode(env)`.
+ms_imagine.execution.runner.run_keyframes executes them, the same function for every policy and for the demo expert
+(with the task's EXEC_CONFIG). The evaluation loop only calls `agent.run_episode(env)`; an EpisodePolicy (the
+expert) is its own agent (``as_agent``).
 
-- `ExpertAgent`: the ground-truth key-frame poses of the task (the paper's "Key-Frame Expert" upper bound).
-- `ImagineAgent`: the Imagination Policy. At the start of each cycle it renders the cameras once, segments P_a and
-  P_b with the task's roles, asks the pick generator for the grasp and the place generator for preplace and place.
-  With `reobserve=True` it renders again after the lift and plans the place from the object as held. Otherwise
-  it plans from the object as it lay; where the policy knows how its demos' grasps settled in the hand as the
-  fingers closed (a grasp's ``extra["settle"]``: the match and demo-refined policies), ``settle=True`` plans the
-  place for the object settled so (``settle_in_hand``). A grasp can settle more than one way (the charger tilts
-  2.6 deg one way or the other on a coin toss of contact), so where the grasp candidates' demos settled differently,
-  one render after the lift tells which: the settling whose predicted object motion the observed object's
-  registration lands nearest (``ImagineAgent._observed_settle``). The place itself stays planned from the first
-  observation, whose clouds are not occluded by the fingers.
+`KeyframeAgent`: at the start of each cycle it renders the cameras once, segments P_a and P_b with the task's roles,
+asks the policy for the grasp and then for preplace and place. With the policy's ``reobserve`` it renders again
+after the lift and the place is predicted from the object as held. Otherwise it is predicted from the object as it
+lay; where the policy knows how its demos' grasps settled in the hand as the fingers closed (a grasp's
+``extra["settle"]``: the match and demo-refined policies), the policy's ``grasp_settle`` plans the place for the
+object settled so (``settle_in_hand``). A grasp can settle more than one way (the charger tilts 2.6 deg one way or
+the other on a coin toss of contact), so where the grasp candidates' demos settled differently, one render after
+the lift tells which: the settling whose predicted object motion the observed object's registration lands nearest
+(``KeyframeAgent._observed_settle``). The place itself stays planned from the first observation, whose clouds are
+not occluded by the fingers.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Optional
-
 import numpy as np
 
-from ms_imagine.execution.config import ExecResult
-from ms_imagine.execution.runner import Choices, expert_episode, run_keyframes
+from ms_imagine.execution.runner import Choices, run_keyframes
 from ms_imagine.geometry import invert_transform, matrix_to_pose, pose_to_matrix, transform_points
-
-
-@dataclass
-class AgentResult:
-    exec: ExecResult
-    """what the executor did (failed_stage, key-frame steps)"""
-    imaginations: list = field(default_factory=list)
-    """the policy's predictions (ms_imagine.policy.Imagination), for pictures"""
+from ms_imagine.policies.base import EpisodePolicy, EpisodeResult, KeyframePolicy
 
 
 def settle_in_hand(grasp, executed: np.ndarray) -> np.ndarray | None:
@@ -52,38 +41,31 @@ def settle_in_hand(grasp, executed: np.ndarray) -> np.ndarray | None:
 _SAME_SETTLE = 0.5  # mm, and deg: settlings nearer than this are one
 
 
-class ExpertAgent:
-    """Ground-truth key-frame poses from the simulator state: the demo expert (ms_imagine.execution.runner), run on
-    the episode the evaluation loop has just reset."""
+def as_agent(policy):
+    """What the evaluation loop runs for a policy: an EpisodePolicy itself, a KeyframePolicy through KeyframeAgent."""
+    if isinstance(policy, EpisodePolicy):
+        return policy
+    if isinstance(policy, KeyframePolicy):
+        return KeyframeAgent(policy)
+    raise TypeError(f"{type(policy).__name__} is neither a KeyframePolicy nor an EpisodePolicy")
 
-    name = "expert"
 
-    def run_episode(self, env) -> AgentResult:
-        return AgentResult(expert_episode(env))
+class KeyframeAgent:
+    """A key-frame policy acting through the key-frame executor: each decision's ``alternatives`` are tried, in
+    order, where its pre-pick or preplace pose cannot be planned (e.g. a grasp from the far side of a body of
+    revolution, which a rotation-invariant model cannot tell from the near side)."""
 
-
-class ImagineAgent:
-    """The Imagination Policy acting through the key-frame executor."""
-
-    name = "imagine"
-
-    def __init__(self, policy, steps: Optional[int] = None, reobserve: bool = False, candidates: int = 8,
-                 settle: bool = False):
-        """candidates: generations per key-frame, in one batch; the consensus one (Policy._ranked) is tried first
-        and the others, in order, where its pre-pick or preplace pose cannot be planned (e.g. a grasp from the far
-        side of a body of revolution, which a rotation-invariant model cannot tell from the near side)."""
-        if candidates < 1:
-            raise ValueError(f"candidates={candidates}: must be >= 1")
+    def __init__(self, policy: KeyframePolicy):
         self.policy = policy
-        self.steps = steps
-        self.reobserve = reobserve
-        self.candidates = candidates
-        self.settle = settle and not reobserve  # (re-observed, the object is seen as it is held)
+        self.reobserve = policy.reobserve
+        self.settle = policy.grasp_settle and not policy.reobserve  # (re-observed, the object is seen as held)
 
     def _clouds(self, env) -> dict:
+        """The segmented clouds {"a": P_a, "b": P_b}, (n, 6) float64 numpy (the interface's type)."""
         from ms_imagine.perception import observe, segment_roles
 
-        return segment_roles(observe(env, "pointcloud"), env, 0)
+        clouds = segment_roles(observe(env, "pointcloud"), env, 0)
+        return {role: np.asarray(cloud, dtype=np.float64) for role, cloud in clouds.items()}
 
     def _observed_settle(self, env, first_b: np.ndarray, grasps: list, executed: np.ndarray) -> np.ndarray | None:
         """The settling of the object in the hand (settle_in_hand) among those of the grasp candidates' demos: the
@@ -110,25 +92,25 @@ class ImagineAgent:
         gaps = [np.linalg.norm(transform_points(M, xyz) - transform_points(seen, xyz), axis=1).mean() for M in motions]
         return settles[int(np.argmin(gaps))]
 
-    def run_episode(self, env) -> AgentResult:
-        imaginations: list = []
+    def run_episode(self, env) -> EpisodeResult:
+        predictions: list = []
 
         def decide(k):
-            pick, fns = self._cycle(env, k, imaginations)
+            pick, fns = self._cycle(env, k, predictions)
             return pick, fns["preplace"], fns["place"]
 
-        return AgentResult(run_keyframes(env, decide), imaginations)
+        return EpisodeResult(run_keyframes(env, decide), predictions)
 
-    def _cycle(self, env, k: int, imaginations: list):
+    def _cycle(self, env, k: int, predictions: list):
         """Observe, predict the grasp of cycle k; return it and the place-stage callables {stage: fn}."""
         base = env.unwrapped
         # per-step language, as in the authors' data: "pick up the wine by the neck", "place the wine on the rack"
         text = {kf.kind: kf.instruction for kf in base.cycle_keyframes(k)}
         clouds = self._clouds(env)  # the only render before the grasp (of this cycle)
         after_lift: dict = {}
-        grasp = self.policy.predict_pick(clouds["b"], text["pick"], steps=self.steps, candidates=self.candidates)
-        grasps = [grasp, *getattr(grasp, "extra", {}).get("alternatives", [])]
-        imaginations.append(grasp)
+        grasp = self.policy.predict_pick(clouds["b"], text["pick"])
+        grasps = [grasp, *grasp.alternatives]
+        predictions.append(grasp)
         pick = Choices([matrix_to_pose(g.pose) for g in grasps])
 
         predicted: dict = {}
@@ -145,15 +127,13 @@ class ImagineAgent:
                 else:
                     # the object observed where it lay: the executed grasp (a candidate, or its twin) holds it there
                     clouds_now, tcp = clouds, pose_to_matrix(pick.executed)
-                im = self.policy.predict_place(clouds_now["a"], clouds_now["b"], text[stage], tcp, stage=stage,
-                                               steps=self.steps, candidates=self.candidates)
-                imaginations.append(im)
+                im = self.policy.predict_place(clouds_now["a"], clouds_now["b"], text[stage], tcp, stage)
+                predictions.append(im)
                 if self.settle and "settle" not in after_lift:  # one look serves preplace and place
                     after_lift["settle"] = self._observed_settle(env, clouds["b"], grasps, tcp)
                 settle = after_lift.get("settle")
                 unsettle = np.eye(4) if settle is None else invert_transform(settle)
-                predicted[stage] = [matrix_to_pose(x.pose @ unsettle)
-                                    for x in (im, *getattr(im, "extra", {}).get("alternatives", []))]
+                predicted[stage] = [matrix_to_pose(x.pose @ unsettle) for x in (im, *im.alternatives)]
             return predicted[stage]
 
         class StageChoices(Choices):  # generated when the arm first gets to the stage

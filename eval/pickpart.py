@@ -194,7 +194,7 @@ def file_observations(path: str, runs: int) -> Iterator[Observation]:
 
 def pickpart_checkpoints(root: Optional[str], kinds) -> dict[str, Path]:
     """{kind: checkpoint} of --checkpoint, else of PickPart-v1's shipped models."""
-    from ms_imagine.eval.loading import checkpoint_paths as in_folder, shipped_models
+    from ms_imagine.policies.loading import checkpoint_paths as in_folder, shipped_models
 
     folder = Path(root) if root else shipped_models(ENV_ID)  # PickPart-v1's MODELS
     if folder is None or not folder.is_dir():
@@ -328,7 +328,7 @@ def main(args: Args) -> int:
     if args.data is not None:
         input_file("--data", args.data)
     if args.json is not None:
-        from ms_imagine.eval.loading import input_paths, shipped_models
+        from ms_imagine.policies.loading import input_paths, shipped_models
 
         models = [args.checkpoint or shipped_models(ENV_ID)]
         output_file("--json", args.json, inputs=[args.data, *input_paths(m for m in models if m is not None)])

@@ -1,9 +1,10 @@
 """`ms-imagine eval-poses`: the fast proxy for success. Each key-frame of held-out demos, predicted from the demo's own
 observed clouds, against the demo's pose: minutes, not the hour a success-rate run takes.
 
-    ms-imagine eval-poses --policy imagine [--checkpoint DIR] --data held_out.h5 [--json out.json]
-    ms-imagine eval-poses --policy match --demos train.h5 --data held_out.h5
+    ms-imagine eval-poses --data held_out.h5 [--policy imagine] [--checkpoint DIR] [--json out.json]
+    ms-imagine eval-poses --data held_out.h5 --policy match --demos train.h5
 
+Any key-frame policy of `ms-imagine eval` (ms_imagine.policies.KeyframePolicy) with the same options and defaults.
 For a pick sample the prediction is the grasp: the object as held, X = TCP^-1 (world -> TCP frame), against the
 demo's T_b. For preplace / place it is the object's motion, M, against the demo's T_a^-1 T_b. Three errors per
 key-frame:
@@ -22,46 +23,46 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Annotated, Generic, Optional, TypeVar
 
 import numpy as np
+import tyro
 
 from ms_imagine.usage import UsageError, at_least, input_file, output_file, run, seed_range
 
 __all__ = ["Args", "main", "pose_errors", "selection_criteria"]
 
+O = TypeVar("O")
+
 
 @dataclass
-class Args:
+class Args(Generic[O]):
+    options: Annotated[O, tyro.conf.arg(name=""), tyro.conf.OmitArgPrefixes]
+    """the chosen policy's own options"""
     data: str
     """held-out training-set file: the key-frames to predict"""
-    policy: Literal["imagine", "match", "pose"] = "imagine"
-    """imagine: the Imagination Policy of --checkpoint; match: registration to the demos of --demos; pose: the direct
-    relative-pose baseline of --checkpoint"""
-    checkpoint: Optional[str] = None
-    """--policy imagine / pose: folder with pick.pt and / or place.pt, or the training folders pick/ and place/
-    (default: the shipped models of the data's tasks); only the key-frames of the models it holds are scored"""
-    demos: Optional[str] = None
-    """--policy match, or --refine demos: the training set whose demos it registers to"""
-    flow_steps: Optional[int] = None
-    """Euler steps per generation (default: the checkpoint's config)"""
-    refine: Literal["none", "icp", "demos"] = "none"
-    """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one; demos
-    snaps each key-frame to the nearest of those registered from the demos of --demos"""
-    refine_metric: Literal["pose", "chamfer"] = "pose"
-    """--refine demos: the distance to the imagined key-frame (ms_imagine.policy.demo_refine): pose (centroid + 5 cm
-    per radian) or chamfer (blind to turns about an axis of symmetry)"""
-    refine_average: bool = False
-    """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged frame;
-    ms_imagine.policy.demo_refine)"""
-    candidates: int = 1
-    """generations per key-frame; the consensus one is scored"""
+    policy: str = "imagine"
+    """a key-frame policy of `ms-imagine eval` (imagine, pose, match, or MODULE:CLASS / path/to/file.py:CLASS); the
+    options below are this policy's (`--policy NAME --help` lists another's)"""
     limit: Optional[int] = None
     """score at most this many samples"""
     seed: int = 0
     """policy seed (the flow's noise and point draws)"""
     json: Optional[str] = None
     """write per-sample errors and the summary here"""
+
+
+def args_class(argv: list[str]):
+    from ms_imagine.eval.run import policy_args_class
+
+    return policy_args_class(Args, argv)
+
+
+def make_args(policy: str = "imagine", **kw) -> Args:
+    """Args from keywords: ``make_args(data="val.h5", policy="match", demos="train.h5")``."""
+    from ms_imagine.eval.run import policy_args
+
+    return policy_args(Args, policy, **kw)
 
 
 def pose_errors(T_pred: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> dict:
@@ -77,28 +78,23 @@ def pose_errors(T_pred: np.ndarray, T_true: np.ndarray, points: np.ndarray) -> d
                 chamfer_mm=1000 * chamfer_distance(moved_p, moved_t))
 
 
-def _uses_demos(args: Args) -> bool:
-    from ms_imagine.eval.loading import uses_demo_set
+def _policies(args: Args, env_ids: list[str]):
+    """{env id: the policy that predicts its key-frames}: one per distinct resolved options, so tasks that share
+    their models and demos share one policy (and its random stream), as one model scored on all of them."""
+    from ms_imagine.policies import KeyframePolicy, policy_class
 
-    return uses_demo_set(args.policy, args.refine, args.refine_metric, "--demos", args.demos, args.refine_average)
-
-
-def _policy(args: Args, env_ids: list[str]):
-    from ms_imagine.eval.loading import check_demos_cover, demo_policy, load_policy, model_folders
-
-    demos = demo_policy("--demos", args.demos) if _uses_demos(args) else None
-    if demos is not None:
-        check_demos_cover("--demos", args.demos, demos, env_ids)
-    if args.policy == "match":
-        return demos
-
-    folders = set(model_folders(args.checkpoint, env_ids, args.policy).values())
-    if len(folders) > 1:
-        raise UsageError(f"--checkpoint: the tasks of --data {args.data} have different shipped models "
-                         f"({', '.join(sorted(folders))}); pass --checkpoint, or data of one model's tasks")
-    return load_policy(folders.pop(), args.seed, args.flow_steps, args.refine, args.policy, required=False,
-                       demos=demos, refine_metric=args.refine_metric,
-                       refine_average=args.refine_average)
+    cls = policy_class(args.policy)
+    if not issubclass(cls, KeyframePolicy):
+        raise UsageError(f"--policy {args.policy}: eval-poses scores key-frame policies; this one runs whole episodes")
+    resolved = {e: cls.resolve(args.options, e) for e in env_ids}
+    built: dict = {}
+    out = {}
+    for e, options in resolved.items():
+        key = repr(options)
+        if key not in built:
+            built[key] = cls.create(options, e, args.seed)
+        out[e] = built[key]
+    return cls, resolved, out
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -126,39 +122,34 @@ def selection_criteria(rows: list[dict]) -> dict:
 
 
 def main(args: Args) -> int:
-    from ms_imagine.dataset import TrainingSetError, read_training_set
+    from ms_imagine.dataset import TrainingSetError, read_training_set, tcp_in_gripper_attr
     from ms_imagine.geometry import invert_transform
+    from ms_imagine.policies.base import options_record
 
-    at_least("--candidates", args.candidates, 1)
-    at_least("--flow-steps", args.flow_steps, 1)
     at_least("--limit", args.limit, 1)
     seed_range("--seed", args.seed)
-    _uses_demos(args)
-    if args.json is not None:
-        from ms_imagine.eval.loading import CHECKPOINT_DIR, input_paths
-
-        models = [args.checkpoint] if args.checkpoint else [d for d in CHECKPOINT_DIR.iterdir() if d.is_dir()]
-        output_file("--json", args.json, inputs=[args.data, args.demos, *input_paths(models)])
     try:
-        samples, _ = read_training_set(input_file("--data", args.data))
+        samples, attrs = read_training_set(input_file("--data", args.data))
+        tcp_in_gripper = tcp_in_gripper_attr(attrs, args.data)
     except TrainingSetError as e:
         raise UsageError(f"--data: {e}") from None
-    policy = _policy(args, sorted({s.env_id for s in samples}))
-    tcp_in_gripper = getattr(policy, "tcp_in_gripper", None)
-    tcp_in_gripper = np.eye(4) if tcp_in_gripper is None else np.asarray(tcp_in_gripper, dtype=np.float64)
+    cls, resolved, policies = _policies(args, sorted({s.env_id for s in samples}))
+    if args.json is not None:
+        output_file("--json", args.json, inputs=[args.data, *(p for o in resolved.values() for p in cls.files(o))])
     rows, t0 = [], time.time()
-    samples = [s for s in samples if ("pick" if s.kind == "pick" else "place") in policy.kinds]
+    samples = [s for s in samples if ("pick" if s.kind == "pick" else "place") in policies[s.env_id].kinds]
     if not samples:
         raise UsageError(f"--data {args.data}: no key-frames of the kinds this checkpoint has models for")
     for s in samples[: args.limit]:
+        policy = policies[s.env_id]
         pb = s.pb[:, :3].astype(np.float64)
         if s.kind == "pick":
-            im = policy.predict_pick(s.pb, s.instruction, steps=args.flow_steps, candidates=args.candidates)
-            pred = invert_transform(im.pose @ invert_transform(tcp_in_gripper))  # world -> canonical gripper frame
+            im = policy.predict_pick(s.pb, s.instruction)
+            # the object in the data's canonical gripper frame (that of its T_b)
+            pred = invert_transform(im.pose @ invert_transform(np.eye(4) if tcp_in_gripper is None else tcp_in_gripper))
             true = s.Tb.astype(np.float64)
         else:
-            im = policy.predict_place(s.pa, s.pb, s.instruction, np.eye(4), stage=s.kind, steps=args.flow_steps,
-                                      candidates=args.candidates)
+            im = policy.predict_place(s.pa, s.pb, s.instruction, np.eye(4), s.kind)
             pred, true = im.motion, invert_transform(s.Ta.astype(np.float64)) @ s.Tb.astype(np.float64)
         rows.append(dict(env_id=s.env_id, kind=s.kind, source=s.source, seconds=im.seconds,
                          **pose_errors(np.asarray(pred, dtype=np.float64), true, pb)))
@@ -175,13 +166,13 @@ def main(args: Args) -> int:
     if args.json is not None:
         from ms_imagine.usage import write_json
 
-        write_json(args.json, dict(policy=args.policy, data=args.data, checkpoint=args.checkpoint, demos=args.demos,
-                                   refine=args.refine, candidates=args.candidates, summary=summary, criteria=criteria,
-                                   samples=rows) | ({"refine_metric": args.refine_metric, "refine_average": args.refine_average}
-                                                  if args.refine == "demos" else {}))
+        options = {e: options_record(o) for e, o in resolved.items()}
+        labels = sorted({cls.label(o) for o in resolved.values()})
+        write_json(args.json, dict(policy=args.policy, policy_label="/".join(labels), policy_options=options,
+                                   data=args.data, seed=args.seed, summary=summary, criteria=criteria, samples=rows))
         print(f"wrote {args.json}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(run(Args, main))
+    sys.exit(run(args_class, main))

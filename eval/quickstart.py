@@ -30,9 +30,9 @@ class Args:
 
 def main(args: Args) -> int:
     out = output_dir("--out", args.out)
-    eval_args = run.Args(env_id=args.env_id, policy="imagine", num_episodes=args.num_episodes,
-                         json=str(out / "results.json"), video_dir=str(out / "videos"),
-                         image_dir=str(out / "images"))
+    eval_args = run.make_args(env_id=args.env_id, policy="imagine", num_episodes=args.num_episodes,
+                              json=str(out / "results.json"), video_dir=str(out / "videos"),
+                              image_dir=str(out / "images"))
     return run.main(eval_args)  # (it says where the results, the videos and the pictures went)
 
 

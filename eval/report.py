@@ -54,9 +54,13 @@ class Args:
     """rewrite the report blocks (<!-- report TABLE --> ... <!-- /report -->) of this markdown file"""
     check: Optional[str] = None
     """exit 1 where a report block of this markdown file differs from what the results give"""
+    same_as: Optional[str] = None
+    """a reproduction check: exit 1 where an episode of RESULTS differs from the episode of the same task, run and
+    seed in these results (a JSON or a folder of them) in its success, failed stage or key-frame steps"""
 
 
-# "+": eval --refine, then --refine-average and --grasp-settle where they were on
+# the labels eval records (each policy's label of its options: "+" eval --refine, then --refine-average and
+# --grasp-settle where they were on); another label sorts after these and shows as it is
 POLICY_ORDER = ("imagine", "imagine+demos", "imagine+demos+average+settle", "imagine+icp", "pose", "match", "expert")
 POLICY_NAMES = {"imagine": "Imagination Policy (ms-imagine)",
                 "imagine+demos": "Imagination Policy, refined by the demos (ms-imagine)",
@@ -101,6 +105,18 @@ def _kind(data) -> Optional[str]:
     return None
 
 
+def _older_label(t: dict, data: dict) -> str:
+    """The label of a result JSON written before eval recorded one: the policy, then its refinement options."""
+    policy = str(t.get("policy") or data.get("policy"))
+    refine = t.get("refine") or data.get("refine") or "none"
+    if refine != "none":
+        policy = f"{policy}+{refine}"
+    for option, suffix in (("refine_average", "average"), ("grasp_settle", "settle")):
+        if t.get(option, data.get(option)):
+            policy = f"{policy}+{suffix}"
+    return policy
+
+
 def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evaluation], dict[str, dict]]:
     """The evaluations and pick-part results under the given files / folders (see the module docstring)."""
     groups: dict[tuple, Evaluation] = {}
@@ -134,13 +150,7 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
                 pickpart[f"{name}/{path.stem}" if item.is_dir() else name] = data
                 continue
             for t in (data["tasks"] if "tasks" in data else [data]):
-                policy = str(t.get("policy") or data.get("policy"))
-                refine = t.get("refine") or data.get("refine") or "none"
-                if refine != "none":
-                    policy = f"{policy}+{refine}"
-                for option, suffix in (("refine_average", "average"), ("grasp_settle", "settle")):
-                    if t.get(option, data.get(option)):
-                        policy = f"{policy}+{suffix}"
+                policy = t.get("policy_label") or _older_label(t, data)
                 demos = None if policy == "expert" else (t.get("demos") or default_demos)
                 key = (name, policy, demos)
                 groups.setdefault(key, Evaluation(name, policy, demos)).tasks.append(t)
@@ -182,7 +192,10 @@ def markdown_table(data: dict, demos: int = 10) -> str:
 
     tasks = data["tasks"] if "tasks" in data else [data]
     policy = data.get("policy") or tasks[0].get("policy")
-    paper_row = row_of(policy)
+    if tasks and "paper_row" in tasks[0]:  # what eval recorded; a policy that names none: the paper's method
+        paper_row = tasks[0]["paper_row"] or "imagine"
+    else:  # an older JSON
+        paper_row = row_of(policy)
     paper_col = "paper, expert" if paper_row == "expert" else f"paper, {paper_row} ({demos} demos)"
     lines = [f"| task | successes | success_once | success_at_end | episode_len | wall s / episode | failures | "
              f"{paper_col} |", "|---|---|---|---|---|---|---|---|"]
@@ -380,6 +393,32 @@ def update_blocks(text: str, made: dict[str, str]) -> tuple[str, list[str]]:
 USAGE = "ms-imagine report RESULTS... [--chart PNG] [--update DOC | --check DOC]"
 
 
+def _episodes(given: list[str]) -> dict[tuple, dict]:
+    """{(env id, run, seed): episode} of every evaluation under the given files / folders."""
+    out = {}
+    for item in map(Path, given):
+        for path in sorted(item.rglob("*.json")) if item.is_dir() else [item]:
+            data = _read(path)
+            if _kind(data) != "eval":
+                continue
+            for t in data["tasks"] if "tasks" in data else [data]:
+                for e in t["episodes"]:
+                    out[t["env_id"], e.get("run", 0), e["seed"]] = e
+    return out
+
+
+SAME = ("success_once", "failed_stage", "keyframe_steps")  # what a reproduction must repeat, episode by episode
+
+
+def same_episodes(results: list[str], reference: str) -> tuple[int, list[str]]:
+    """(episodes compared, a line per difference) between the results and a reference, on the episodes both have."""
+    ours, theirs = _episodes(results), _episodes([reference])
+    common = sorted(set(ours) & set(theirs))
+    differences = [f"{k[0]} run {k[1]} seed {k[2]}: {field} {ours[k].get(field)!r} here, {theirs[k].get(field)!r} "
+                   f"there" for k in common for field in SAME if ours[k].get(field) != theirs[k].get(field)]
+    return len(common), differences
+
+
 def main(args: Args) -> int:
     if not args.results:
         raise UsageError(f"RESULTS is required: the eval JSONs or folders of them (usage: {USAGE})")
@@ -393,6 +432,17 @@ def main(args: Args) -> int:
         for item in map(Path, args.results):  # the JSONs under a folder of results are inputs too
             not_an_input("--chart", chart, item.rglob("*.json") if item.is_dir() else [item])
     evals, pickpart = load_results(args.results, args.demos)
+    if args.same_as is not None:
+        if not Path(args.same_as).exists():
+            raise UsageError(f"--same-as {args.same_as}: no such file or folder")
+        compared, differences = same_episodes(args.results, args.same_as)
+        if not compared:
+            raise UsageError(f"--same-as {args.same_as}: no episode of the same task, run and seed as the results")
+        for line in differences:
+            print(line)
+        print(f"{compared} episodes compared with {args.same_as}: "
+              + (f"{len({d.split(':')[0] for d in differences})} differ" if differences else "all the same"))
+        return 1 if differences else 0
     made = tables(evals, pickpart)
     target = args.update or args.check
     if target is not None:

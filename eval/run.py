@@ -1,58 +1,61 @@
-"""`ms-imagine eval`: ManiSkill-style evaluation of the Imagination Policy or the key-frame expert.
+"""`ms-imagine eval`: ManiSkill-style evaluation of a policy: this package's (imagine, pose, match, expert) or another
+project's (--policy MODULE:CLASS or path/to/file.py:CLASS; ms_imagine.policies.base says what it implements).
 
-    ms-imagine eval -e StackWine-v1 --policy imagine [--checkpoint DIR] -n 25 [--seed 10000] [--runs 3] \
-        [--json out.json] [--video-dir videos/]
+    ms-imagine eval -e StackWine-v1 [--policy imagine] -n 25 [--seed 10000] [--runs 3] [--json out.json] \
+        [--video-dir videos/]
     ms-imagine eval -e rlbench --policy expert -n 25      # a table over the six RLBench tasks, like the paper's
     ms-imagine eval -e all --policy expert -n 50 --seed 0 # every task
+    ms-imagine eval --policy match --help                 # a policy's own options
+
+Each policy takes its own options (a flag of another policy is refused) and decides its defaults for each task, so
+`-e all` runs every task as `-e ID` would; the resolved options are printed once per task and recorded in the JSON,
+with the package version and the sha256 of every file the policy read.
 
 Protocol (ManiSkill's fair evaluation): the env is reconfigured every episode (reconfiguration_freq=1),
 terminations are ignored, and each episode runs the agent's whole key-frame sequence. `success_once` (success at
 any step) is the main metric, with `success_at_end` and `episode_len` beside it. Episode i uses env seed S + i;
-run r uses policy seed `policy_seed + r`. Test seeds start at 10000 by default, disjoint from demo seeds (0 up).
-A planning failure or an exception fails that episode and is counted; Ctrl-C stops and still writes the JSON for
-the episodes done.
+run r builds the policy with seed `policy_seed + r` (for each task afresh, so a task's episodes do not depend on the
+tasks run before it). Test seeds start at 10000 by default, disjoint from demo seeds (0 up). A planning failure or an
+exception fails that episode and is counted; Ctrl-C stops and still writes the JSON for the episodes done.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
-import os
 import sys
 import time
 import traceback
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Generic, Optional, TypeVar
 
 import numpy as np
 import tyro
 
-from ms_imagine.eval.loading import (SHIPPED_DEMOS, check_demos_cover, demo_policy, input_paths, load_policy,
-                                     model_folders, shipped_models, uses_demo_set)
-from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, choice, output_dir, output_file, raise_if_interrupted,
-                              seed_range, write_json)
+from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, choice, output_dir, output_file,
+                              raise_if_interrupted, seed_range, write_json)
 
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; evaluation seeds start here
 SETTLE_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
+DEFAULT_POLICY = "imagine"
+
+O = TypeVar("O")
 
 
 @dataclass
-class Args:
+class Args(Generic[O]):
+    options: Annotated[O, tyro.conf.arg(name=""), tyro.conf.OmitArgPrefixes]
+    """the chosen policy's own options"""
     env_id: Annotated[str, tyro.conf.arg(aliases=["-e"])] = "StackWine-v1"
     """env id (the "ms_imagine:" prefix is accepted), a task group (rlbench, real-robot, long-horizon, articulated,
     ablation), or "all" for every task"""
-    policy: Literal["imagine", "expert", "match", "pose"] = "imagine"
-    """imagine: the Imagination Policy; expert: the ground-truth key-frame poses (the paper's upper bound); match: the
-    training-free baseline that registers the observed clouds to the demos of --data; pose: the direct relative-pose
-    baseline of --checkpoint (`ms-imagine train --predicts pose`)"""
-    data: Optional[str] = None
-    """--policy match, or --refine demos: the training set (`ms-imagine demos convert`) whose demos it registers to;
-    --refine demos with shipped models that ship their demos: default those (demos.h5 beside them)"""
-    checkpoint: Optional[str] = None
-    """folder holding the pick and place checkpoints (pick.pt / place.pt, or training folders pick/ and place/);
-    default: each task's shipped models (its MODELS folder of ms_imagine/checkpoints; the pose baseline's is
-    MODELS_pose)"""
+    policy: str = DEFAULT_POLICY
+    """imagine: the Imagination Policy; pose: the direct relative-pose baseline; match: the training-free baseline
+    that registers the observed clouds to demos; expert: the ground-truth key-frame poses (the paper's upper bound);
+    or another project's policy, MODULE:CLASS or path/to/file.py:CLASS. The options below are this policy's
+    (`--policy NAME --help` lists another's)"""
     num_episodes: Annotated[int, tyro.conf.arg(aliases=["-n"])] = 10
     """episodes per run"""
     seed: int = TEST_SEED
@@ -60,28 +63,7 @@ class Args:
     runs: int = 1
     """evaluation runs, each with its own policy seed"""
     policy_seed: int = 0
-    """run r samples the flow with seed policy_seed + r"""
-    flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
-    """Euler steps per generation (default: the checkpoint's config; --steps is a deprecated alias)"""
-    refine: Literal["auto", "none", "icp", "demos"] = "auto"
-    """--policy imagine: icp refines each Kabsch fit by registering the observed cloud onto the imagined one; demos
-    snaps each key-frame to the nearest of those registered from the demos of --data; auto, for each task: demos
-    with --data, or with shipped models that ship their demos (demos.h5 beside them), else none"""
-    refine_metric: Literal["pose", "chamfer"] = "pose"
-    """--refine demos: the distance to the imagined key-frame (ms_imagine.policy.demo_refine): pose (centroid + 5 cm
-    per radian) or chamfer (blind to turns about an axis of symmetry)"""
-    refine_average: bool = False
-    """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged frame;
-    ms_imagine.policy.demo_refine)"""
-    reobserve: bool = False
-    """render again after the grasp and plan the place from the object as held"""
-    grasp_settle: bool = False
-    """--policy match, --refine demos (without --reobserve): plan the place for the object settled in the hand as
-    the grasp's demos' objects did when their fingers closed (the training set's held poses; where they settled
-    differently, one render after the lift tells which way this one did); default: held rigidly as it lay"""
-    candidates: int = 8
-    """generations per key-frame (one batch): the consensus one is executed, the others tried where it cannot be
-    planned"""
+    """run r builds the policy with seed policy_seed + r (the flow's noise and point draws)"""
     camera_size: int = 128
     """camera resolution"""
     json: Optional[str] = None
@@ -98,51 +80,69 @@ class Args:
     """no progress bar"""
 
 
+def _given_policy(argv: list[str]) -> str:
+    """The --policy of a command line (the last one given), before it is parsed."""
+    spec = DEFAULT_POLICY
+    for i, token in enumerate(argv):
+        if token == "--policy" and i + 1 < len(argv):
+            spec = argv[i + 1]
+        elif token.startswith("--policy="):
+            spec = token.split("=", 1)[1]
+    return spec
+
+
+def check_policy_flags(argv: list[str], cls, common: list[str]) -> None:
+    """A flag of another of this package's policies, given to this one, is a UsageError that says whose it is."""
+    from ms_imagine.policies import policy_class, policy_names
+    from ms_imagine.usage import flags
+
+    own = set(flags(cls.Options)) | set(common)
+    for token in argv:
+        word = token.split("=", 1)[0]
+        if not word.startswith("--") or word in own or word in ("--help",):
+            continue
+        owners = [n for n in policy_names() if word in flags(policy_class(n).Options)]
+        if owners:
+            mine = ", ".join(flags(cls.Options)) or "none"
+            raise UsageError(f"{word} is an option of --policy {' / '.join(owners)}, not of --policy "
+                             f"{cls.name or cls.__name__} (its options: {mine})")
+
+
+def policy_args_class(generic, argv: list[str]):
+    """``generic[Options]`` for the --policy of ``argv`` (the command's flags and that policy's own options): a
+    flag of another policy is refused first."""
+    from ms_imagine.policies import policy_class
+    from ms_imagine.usage import flags
+
+    cls = policy_class(_given_policy(argv))
+    check_policy_flags(argv, cls, flags(generic[cls.Options]))
+    return generic[cls.Options]
+
+
+def args_class(argv: list[str]):
+    """eval's Args for the --policy of ``argv``."""
+    return policy_args_class(Args, argv)
+
+
+def policy_args(generic, policy: str, **kw):
+    """``generic[Options]`` from keywords, the command's and the policy's options alike (for scripts and tests)."""
+    from ms_imagine.policies import policy_class
+
+    cls = policy_class(policy)
+    own = {f.name for f in fields(cls.Options)}
+    unknown = set(kw) - own - {f.name for f in fields(generic)}
+    if unknown:
+        raise UsageError(f"not options of this command or of --policy {policy}: {', '.join(sorted(unknown))}")
+    options = cls.Options(**{k: v for k, v in kw.items() if k in own})
+    return generic[cls.Options](options=options, policy=policy, **{k: v for k, v in kw.items() if k not in own})
+
+
+def make_args(policy: str = DEFAULT_POLICY, **kw) -> Args:
+    """eval's Args from keywords: ``make_args(env_id="PhoneOnBase-v1", policy="match", candidates=4)``."""
+    return policy_args(Args, policy, **kw)
+
+
 # ---------------------------------------------------------------------------------------------------------------
-
-
-def resolve_refine(args: Args, env_id: str) -> Args:
-    """args for one task with --refine auto decided and --data defaulted (see Args.refine and Args.data): each task
-    by its own shipped models, so `-e all` runs every task as `-e ID` would."""
-    shipped = None
-    if args.policy == "imagine" and args.checkpoint is None:
-        folder = shipped_models(env_id)
-        demos = folder / SHIPPED_DEMOS if folder is not None else None
-        shipped = str(demos) if demos is not None and demos.is_file() else None
-    refine = args.refine
-    if refine == "auto":
-        refine = "demos" if args.policy == "imagine" and (args.data or shipped) else "none"
-    data = shipped if refine == "demos" and args.data is None else args.data
-    return replace(args, refine=refine, data=data)
-
-
-def check_policy_covers(policy, env) -> list[str]:
-    """Warnings for key-frame texts of this task that the checkpoint was not trained on."""
-    from ms_imagine.dataset import conditioning_text
-
-    out = []
-    base = env.unwrapped
-    for kf in base.keyframes(0):
-        kind = "pick" if kf.kind == "pick" else "place"
-        known = policy.instructions(kind)
-        text = conditioning_text(kf.kind, kf.instruction)
-        if known and text not in known:
-            out.append(f"{base.spec.id}: the {kind} checkpoint was not trained on {text!r}")
-    envs = {k for kind in ("pick", "place") for k in ((policy.info.get(kind) or {}).get("data_summary") or {}).get("env_ids", {})}
-    if envs and base.spec.id not in envs:
-        out.append(f"{base.spec.id}: the checkpoint was trained on {sorted(envs)} only")
-    return out
-
-
-def check_settling_known(agent, policy, env_id: str) -> list[str]:
-    """A warning where --grasp-settle cannot apply: the demo set records no grasp settling for this task."""
-    from ms_imagine.policy.match import MatchPolicy
-
-    demos = policy if isinstance(policy, MatchPolicy) else getattr(policy, "demos", None)
-    if getattr(agent, "settle", False) and isinstance(demos, MatchPolicy) and not demos.knows_settling(env_id):
-        return [f"{env_id}: the demo set records no grasp settling (converted without held poses): the place is "
-                f"planned for the object held rigidly as it lay; reconvert it with `ms-imagine demos convert`"]
-    return []
 
 
 def make_env(env_id: str, camera_size: int, video_size: Optional[int] = None):
@@ -201,10 +201,11 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
                              for k, (mm, deg) in result.exec.grasp_shift.items()}
         ep["preplace_error"] = {k: {"mm": round(mm, 3), "deg": round(deg, 3)}
                                 for k, (mm, deg) in result.exec.preplace_error.items()}
-    if image_path is not None and result is not None and result.imaginations:
+    imagined = [p for p in result.predictions if hasattr(p, "generated_world")] if result is not None else []
+    if image_path is not None and imagined:  # (a prediction without an imagined cloud has nothing to draw)
         from ms_imagine.eval.plots import imagination_png
 
-        ep["image"] = str(imagination_png(result.imaginations, image_path, title=f"{env.unwrapped.spec.id} seed {seed}"))
+        ep["image"] = str(imagination_png(imagined, image_path, title=f"{env.unwrapped.spec.id} seed {seed}"))
     return ep
 
 
@@ -216,11 +217,12 @@ def _hold_action(env):
     return np.concatenate([qpos[:7], [gripper]]).astype(np.float32)
 
 
-def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
-    """All runs of one task -> the result dict (JSON layout)."""
+def evaluate_task(args: Args, env_id: str, record: dict, policies: list) -> dict:
+    """All runs of one task (``policies``: one per run; ``record``: what the JSON says of the policy) -> the result
+    dict (JSON layout)."""
     from tqdm import tqdm
 
-    from ms_imagine.eval.agents import ExpertAgent, ImagineAgent
+    from ms_imagine.eval.agents import as_agent
     from ms_imagine.wrappers import SparseVideoRecorder, StepLog
 
     video = args.video_dir is not None
@@ -232,42 +234,22 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
                                       save_on_reset=True)
     log = StepLog(wrapped)
     images = image_root(args)
-    out = dict(env_id=env_id, policy=args.policy, checkpoint=None, num_episodes=args.num_episodes,
-               runs=args.runs, seed=args.seed, episodes=[], warnings=[])
-    if args.refine != "none":
-        out["refine"] = args.refine
-    if args.refine == "demos":
-        out["refine_metric"] = args.refine_metric
-        out["refine_average"] = args.refine_average
-    if (args.policy == "match" or args.refine == "demos") and not args.reobserve:
-        out["grasp_settle"] = args.grasp_settle
+    out = dict(env_id=env_id, **record, num_episodes=args.num_episodes, runs=args.runs, seed=args.seed,
+               policy_seed=args.policy_seed, camera_size=args.camera_size, demos=policies[0].demo_count(env_id),
+               episodes=[], warnings=[])
     interrupted = False
     try:
-        for r in range(args.runs):
-            if args.policy == "expert":
-                agent = ExpertAgent()
-            elif args.policy == "match":
-                policy = policies[r]
-                out["checkpoint"] = {"data": args.data}
-                agent = ImagineAgent(policy, candidates=args.candidates, settle=args.grasp_settle)
-            else:
-                policy = policies[r]
-                out["checkpoint"] = {k: v["path"] for k, v in policy.info.items()}
-                if args.refine == "demos":
-                    out["checkpoint"]["data"] = args.data
-                agent = ImagineAgent(policy, steps=args.flow_steps, reobserve=args.reobserve, candidates=args.candidates,
-                                     settle=args.grasp_settle)
-            if args.policy != "expert":
-                out["demos"] = policy_demos(policy, env_id)
+        for r, policy in enumerate(policies):
+            agent = as_agent(policy)
             episodes = []
             bar = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True, disable=args.quiet)
             for i in bar:
-                if r == 0 and i == 0 and args.policy != "expert":
+                if r == 0 and i == 0:
                     log.reset(seed=args.seed)
-                    for w in check_policy_covers(policy, env) + check_settling_known(agent, policy, env_id):
+                    for w in policy.warnings(env):
                         warnings.warn(w)
                         out["warnings"].append(w)
-                img = (Path(images) / env_id / f"run{r}_seed{args.seed + i}.png") if images and args.policy != "expert" else None
+                img = Path(images) / env_id / f"run{r}_seed{args.seed + i}.png" if images else None
                 ep = run_episode(env, log, agent, args.seed + i, max_steps, img)
                 ep.update(run=r, episode=i)
                 episodes.append(ep)
@@ -297,12 +279,23 @@ def evaluate_task(args: Args, env_id: str, policies: list) -> dict:
     return out
 
 
-def policy_demos(policy, env_id: str) -> int | None:
-    """How many demos of env_id the policy learned from (every model of it the same), None where unknown."""
-    from ms_imagine.dataset import demos_of_task
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
-    counts = {demos_of_task(v.get("data_summary"), env_id) for v in policy.info.values()}
-    return counts.pop() if len(counts) == 1 else None
+
+def policy_record(cls, spec: str, options, digests: dict[Path, str]) -> dict:
+    """What a result JSON says of its policy: enough to tell what produced it, and to run it again."""
+    from importlib.metadata import version
+
+    from ms_imagine.policies.base import options_record
+
+    return dict(policy=spec, policy_label=cls.label(options), policy_options=options_record(options),
+                paper_row=cls.paper_row, ms_imagine_version=version("ms-imagine"),
+                files={str(p): digests[p] for p in cls.files(options) if p in digests})
 
 
 def _binomial_se(p: float, n: int) -> float:
@@ -315,13 +308,13 @@ def _summarise(episodes: list[dict]) -> dict:
                 episode_len=float(np.mean([e["episode_len"] for e in episodes])))
 
 
-def print_table(results: list[dict], policy: str) -> None:
-    from ms_imagine.eval.paper import paper_row, paper_success, short_name
+def print_table(results: list[dict], paper_row: Optional[str]) -> None:
+    from ms_imagine.eval.paper import paper_success, short_name
 
     print(f"\n{'task':<18} {'success_once':>14} {'at_end':>8} {'len':>6}   paper (10 demos / expert)")
     for r in results:
         name = short_name(r["env_id"])
-        paper = paper_success(r["env_id"], paper_row(policy))
+        paper = paper_success(r["env_id"], paper_row) if paper_row else None
         ps = f"{paper:.2f}" if paper is not None else "-"
         print(f"{name:<18} {100 * r['success_once']:>7.2f} +- {100 * r['std_err']:<5.2f}"
               f"{100 * r['success_at_end']:>7.1f} {r['episode_len']:>6.0f}   {ps}")
@@ -340,54 +333,43 @@ def resolve_env_ids(name: str) -> list[str]:
 
 
 def main(args: Args) -> int:
-    for flag, value in (("--num-episodes", args.num_episodes), ("--runs", args.runs), ("--flow-steps", args.flow_steps),
-                        ("--candidates", args.candidates), ("--camera-size", args.camera_size),
-                        ("--video-size", args.video_size), ("--video-every", args.video_every)):
+    from ms_imagine.policies import KeyframePolicy, policy_class
+
+    for flag, value in (("--num-episodes", args.num_episodes), ("--runs", args.runs),
+                        ("--camera-size", args.camera_size), ("--video-size", args.video_size),
+                        ("--video-every", args.video_every)):
         at_least(flag, value, 1)
     seed_range("--seed", args.seed, count=args.num_episodes)
     seed_range("--policy-seed", args.policy_seed, count=args.runs)
-    for flag, given, allowed in (("--checkpoint", args.checkpoint is not None, ("imagine", "pose")),
-                                 ("--refine", args.refine not in ("none", "auto"), ("imagine", "pose"))):
-        if given and args.policy not in allowed:
-            raise UsageError(f"{flag} is for --policy {' / '.join(allowed)}; this is --policy {args.policy}")
+    cls = policy_class(args.policy)
+    if not isinstance(args.options, cls.Options):
+        raise UsageError(f"--policy {args.policy} takes {cls.Options.__name__}, not {type(args.options).__name__}")
     env_ids = resolve_env_ids(args.env_id)
-    tasks = {e: resolve_refine(args, e) for e in env_ids}  # each task's own resolved options
-    uses_demos = {e: uses_demo_set(a.policy, a.refine, a.refine_metric, "--data", a.data, a.refine_average)
-                  for e, a in tasks.items()}
-    if args.grasp_settle and (args.reobserve or not all(uses_demos.values())):
-        raise UsageError("--grasp-settle is for --policy match or --refine demos, without --reobserve (which sees the "
-                         "object as held)")
-    folders = model_folders(args.checkpoint, env_ids, args.policy) if args.policy in ("imagine", "pose") else {}
-    data_paths = list(dict.fromkeys(a.data for a in tasks.values() if a.data is not None))
+    resolved = {e: cls.resolve(args.options, e) for e in env_ids}  # each task's own defaults, checked
+    inputs = list(dict.fromkeys(p for o in resolved.values() for p in cls.files(o)))
     replaced = args.json is not None and Path(args.json).is_file()
     if args.json is not None:
-        output_file("--json", args.json, inputs=[*data_paths, *input_paths(set(folders.values()))])
+        output_file("--json", args.json, inputs=inputs)
     for flag, folder in (("--video-dir", args.video_dir), ("--image-dir", args.image_dir)):
         if folder is not None:
-            if args.json is not None and os.path.realpath(folder) == os.path.realpath(args.json):
+            if args.json is not None and Path(folder).resolve() == Path(args.json).resolve():
                 raise UsageError(f"{flag} {folder} is the --json file; give a folder of its own")
             output_dir(flag, folder)
-    # a task has a demo set exactly where its policy registers to one (uses_demo_set); deterministic, one
-    # MatchPolicy per demo set serves every run and every task of it
-    demo_sets = {path: demo_policy("--data", path) for path in data_paths}
-    for path, demos in demo_sets.items():
-        check_demos_cover("--data", path, demos, [e for e, a in tasks.items() if a.data == path])
-    policies: dict[str, list] = {}  # env id -> one policy per run
-    loaded: dict[tuple, list] = {}  # (model folder, refine, demo set) -> one policy per run
-    for e, a in tasks.items():
-        demos = demo_sets.get(a.data)
-        if a.policy == "match":
-            policies[e] = [demos] * a.runs
-        elif e in folders:
-            key = (folders[e], a.refine, a.data)
-            if key not in loaded:
-                loaded[key] = [load_policy(folders[e], a.policy_seed + r, a.flow_steps, a.refine, a.policy,
-                                           demos=demos, refine_metric=a.refine_metric,
-                                           refine_average=a.refine_average) for r in range(a.runs)]
-            policies[e] = loaded[key]
+    digests = {p: sha256(p) for p in inputs if p.is_file()}
+    records, policies = {}, {}
+    for e, options in resolved.items():
+        records[e] = policy_record(cls, args.policy, options, digests)
+        given = records[e]["policy_options"]
+        print(f"{e}: --policy {args.policy} ({records[e]['policy_label']})"
+              + (": " + ", ".join(f"{k}={v}" for k, v in given.items()) if given else ""))
+        policies[e] = [cls.create(options, e, args.policy_seed + r) for r in range(args.runs)]  # (before any work)
+        if isinstance(policies[e][0], KeyframePolicy):
+            missing = [k for k in ("pick", "place") if k not in policies[e][0].kinds]
+            if missing:
+                raise UsageError(f"--policy {args.policy}: it has no {' or '.join(missing)} model for {e}")
     results = []
     for env_id in env_ids:
-        res = evaluate_task(tasks[env_id], env_id, policies.get(env_id, []))
+        res = evaluate_task(args, env_id, records[env_id], policies.pop(env_id))
         results.append(res)
         stages = "".join(f"  {k}: {v:.4f}" for k, v in res.get("stages", {}).items())  # multi-stage tasks
         print(f"{env_id}: success_once: {res['success_once']:.4f} +- {res['std_err']:.4f}  "
@@ -395,7 +377,7 @@ def main(args: Args) -> int:
         if res["interrupted"]:
             break
     if len(results) > 1:
-        print_table(results, args.policy)
+        print_table(results, cls.paper_row)
     if args.json:
         write_json(args.json, results[0] if len(results) == 1 else dict(policy=args.policy, tasks=results))
         print(f"wrote {args.json}" + (" (replacing the earlier file)" if replaced else ""))
@@ -404,7 +386,9 @@ def main(args: Args) -> int:
             from ms_imagine.eval.report import Evaluation
 
             demos = {r.get("demos") for r in results}
-            evaluation = Evaluation(Path(args.json).stem, args.policy, demos.pop() if len(demos) == 1 else None, results)
+            labels = {r["policy_label"] for r in results}
+            evaluation = Evaluation(Path(args.json).stem, labels.pop() if len(labels) == 1 else args.policy,
+                                    demos.pop() if len(demos) == 1 else None, results)
             png = success_bar_chart([evaluation], Path(args.json).with_suffix(".png"))
             print(f"wrote {png}")
     for label, root, pattern in (("videos", args.video_dir, "*.mp4"), ("imagination pictures", image_root(args), "*.png")):
@@ -418,4 +402,4 @@ def main(args: Args) -> int:
 if __name__ == "__main__":
     from ms_imagine.usage import run
 
-    sys.exit(run(Args, main))
+    sys.exit(run(args_class, main))

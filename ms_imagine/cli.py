@@ -53,7 +53,8 @@ def _dispatch(argv: list[str]) -> int:
         words = name.split()
         if argv[: len(words)] == words:
             module = importlib.import_module(COMMANDS[name][0])
-            return usage.run(module.Args, module.main, argv=argv[len(words):], prog=f"ms-imagine {name}")
+            args = getattr(module, "args_class", module.Args)  # (eval: the flags depend on --policy)
+            return usage.run(args, module.main, argv=argv[len(words):], prog=f"ms-imagine {name}")
     groups = {n.split()[0] for n in COMMANDS if " " in n}
     if argv and argv[0] in groups and (argv[1:2] == [] or argv[1] in ("-h", "--help")):  # "ms-imagine demos"
         print(_usage(argv[0] + " "))

@@ -48,6 +48,7 @@ __all__ = [
     "write_training_set",
     "merge_training_sets",
     "episodes_per_env",
+    "tcp_in_gripper_attr",
     "grasp_settling",
     "demos_of_task",
     "preprocess_cloud",
@@ -393,13 +394,9 @@ class ImagineDataset(Dataset):
     def tcp_in_gripper(self) -> torch.Tensor | None:
         """The optional file attr `tcp_in_gripper` (first file that has it) as a (4, 4) float64 tensor."""
         for path, attrs in self.file_attrs.items():
-            if "tcp_in_gripper" in attrs:
-                v = attrs["tcp_in_gripper"]
-                try:
-                    T = torch.as_tensor(np.asarray(json.loads(v) if isinstance(v, str) else v, dtype=np.float64))
-                    return T.reshape(4, 4)
-                except (ValueError, RuntimeError) as e:
-                    raise TrainingSetError(f"{path}: attr tcp_in_gripper is not a 4x4 matrix ({e})") from e
+            T = tcp_in_gripper_attr(attrs, path)
+            if T is not None:
+                return torch.from_numpy(T)
         return None
 
     def summary(self) -> dict:
@@ -422,6 +419,17 @@ class ImagineDataset(Dataset):
             "episodes": len({(s.env_id, s.episode_id) for s in self.samples}),
             "episodes_per_env": episodes_per_env(self.samples),
         }
+
+
+def tcp_in_gripper_attr(attrs: dict, where) -> np.ndarray | None:
+    """A training set's optional attr `tcp_in_gripper` as a (4, 4) float64 array (None where absent)."""
+    if "tcp_in_gripper" not in attrs:
+        return None
+    v = attrs["tcp_in_gripper"]
+    try:
+        return np.asarray(json.loads(v) if isinstance(v, str) else v, dtype=np.float64).reshape(4, 4)
+    except ValueError as e:
+        raise TrainingSetError(f"{where}: attr tcp_in_gripper is not a 4x4 matrix ({e})") from e
 
 
 def episodes_per_env(samples: Iterable[Sample]) -> dict[str, int]:

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import inspect
 import json
 import os
 import re
@@ -37,7 +38,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 
 __all__ = ["UsageError", "INTERRUPTED", "STDOUT_CLOSED", "SEED_MAX", "at_least", "seed_range", "choice",
-           "did_you_mean", "torch_device", "file_name", "input_file", "input_files", "file_key", "output_file",
+           "did_you_mean", "flags", "torch_device", "file_name", "input_file", "input_files", "file_key", "output_file",
            "output_dir", "not_an_input", "write_json", "run", "cli_args", "catch_interrupts", "raise_if_interrupted"]
 
 INTERRUPTED = 130  # the shell's exit status for SIGINT
@@ -257,20 +258,30 @@ def _expand_home(args):
             return type(v)(expand(x) for x in v)
         return v
 
-    changes = {f.name: expand(getattr(args, f.name)) for f in dataclasses.fields(args) if f.init}
+    def value(v):
+        return _expand_home(v) if dataclasses.is_dataclass(v) else expand(v)
+
+    changes = {f.name: value(getattr(args, f.name)) for f in dataclasses.fields(args) if f.init}
     return dataclasses.replace(args, **changes)
 
 
 # ---------------------------------------------------------------------------------------------------- parsing
-def _flags(args_cls) -> list[str]:
-    """Every flag of a tyro Args dataclass, aliases included."""
+def flags(args_cls) -> list[str]:
+    """Every flag of a tyro Args dataclass, aliases included (and those of a nested dataclass whose prefix tyro
+    omits: a policy's options)."""
     import typing
 
     out = []
-    hints = typing.get_type_hints(args_cls, include_extras=True)
-    for f in dataclasses.fields(args_cls):
+    hints = typing.get_type_hints(typing.get_origin(args_cls) or args_cls, include_extras=True)
+    nested = dict(zip(getattr(typing.get_origin(args_cls), "__parameters__", ()), typing.get_args(args_cls)))
+    for f in dataclasses.fields(typing.get_origin(args_cls) or args_cls):
+        hint = hints.get(f.name)
+        inner = nested.get(typing.get_args(hint)[0] if typing.get_origin(hint) is typing.Annotated else hint)
+        if inner is not None and dataclasses.is_dataclass(inner):
+            out += flags(inner)
+            continue
         out.append("--" + f.name.replace("_", "-"))
-        for meta in getattr(hints.get(f.name), "__metadata__", ()):
+        for meta in getattr(hint, "__metadata__", ()):
             out += list(getattr(meta, "aliases", None) or ())
     return out
 
@@ -291,11 +302,11 @@ def _parse_error(args_cls):
             options = [t for t in event.tokens if t.startswith("-")]
             if options:
                 word = options[0].split("=")[0]
-                raise UsageError(f"unknown option {word}{did_you_mean(word, _flags(args_cls))}; see --help")
+                raise UsageError(f"unknown option {word}{did_you_mean(word, flags(args_cls))}; see --help")
             raise UsageError(f"unexpected argument {event.tokens[0]!r}; see --help")
         if isinstance(event, E.MissingArgs):
-            flags = [_flag_name(a.arg) for a in event.missing_arguments]
-            raise UsageError(f"{', '.join(flags)} {'is' if len(flags) == 1 else 'are'} required; see --help")
+            names = [_flag_name(a.arg) for a in event.missing_arguments]
+            raise UsageError(f"{', '.join(names)} {'is' if len(names) == 1 else 'are'} required; see --help")
         if isinstance(event, E.BadValue):
             flag = _flag_name(event.argument)
             if event.offending_value is not None:
@@ -360,7 +371,8 @@ def stdout_closed() -> bool:
 
 # ---------------------------------------------------------------------------------------------------- run
 def run(args_cls, main: Callable, argv: Optional[list[str]] = None, prog: Optional[str] = None) -> int:
-    """Parse ``args_cls`` (tyro), call ``main(args)``; an int result is the exit status (anything else: 0). A
+    """Parse ``args_cls`` (tyro; or a function of argv that returns the class, where the flags depend on one of
+    them), call ``main(args)``; an int result is the exit status (anything else: 0). A
     UsageError is one line on stderr and status 2; Ctrl-C that ``main`` did not handle is status 130; a closed
     stdout is status 141, quietly. Folders the checks created stay only where something was written to them or the
     run succeeded."""
@@ -368,6 +380,8 @@ def run(args_cls, main: Callable, argv: Optional[list[str]] = None, prog: Option
     _created.clear()
     status = 1
     try:
+        if inspect.isfunction(args_cls):
+            args_cls = args_cls(list(sys.argv[1:] if argv is None else argv))
         args = cli_args(args_cls, argv, prog)
         catch_interrupts()
         result = main(args)

@@ -2,21 +2,23 @@
 rather than raised, and the Imagination Policy agent end to end with a tiny checkpoint."""
 
 import json
+from pathlib import Path
 
 import pytest
 
-from ms_imagine.eval import loading as L
 from ms_imagine.eval import run as R
+from ms_imagine.policies import loading as L
 from ms_imagine.usage import UsageError
 
-JSON_KEYS = {"env_id", "policy", "checkpoint", "num_episodes", "runs", "success_once", "success_at_end", "std_err",
+JSON_KEYS = {"env_id", "policy", "policy_label", "policy_options", "paper_row", "ms_imagine_version", "files",
+             "num_episodes", "runs", "seed", "policy_seed", "camera_size", "success_once", "success_at_end", "std_err",
              "episodes", "episode_len"}
 
 
 def _args(tmp_path, **kw):
     base = dict(policy="expert", num_episodes=1, camera_size=48, quiet=True, json=str(tmp_path / "out.json"))
     base.update(kw)
-    return R.Args(**base)
+    return R.make_args(**base)
 
 
 # (every task's eval expert against its demo expert: tests/test_execution.py)
@@ -26,6 +28,7 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     data = json.loads((tmp_path / "out.json").read_text())
     assert JSON_KEYS <= set(data)
     assert data["env_id"] == env_id and data["policy"] == "expert" and data["num_episodes"] == 1
+    assert data["policy_options"] == {} and data["paper_row"] == "expert" and data["files"] == {}
     assert isinstance(data["success_once"], float) and data["success_once"] == 1.0
     (ep,) = data["episodes"]
     assert ep["seed"] == R.TEST_SEED and ep["success_once"] and ep["failed_stage"] is None
@@ -43,7 +46,7 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
 def test_planner_failure_is_counted_not_raised(tmp_path, monkeypatch):
     """A key-frame that cannot be planned fails that episode; an exception in the agent fails the next one;
     the evaluation goes on and writes both."""
-    from ms_imagine.eval import agents
+    from ms_imagine.execution import runner
     from ms_imagine.execution.config import ExecResult
 
     calls = {"n": 0}
@@ -54,7 +57,7 @@ def test_planner_failure_is_counted_not_raised(tmp_path, monkeypatch):
             return ExecResult(success=False, failed_stage="pick: no IK solution")
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(agents, "expert_episode", flaky)
+    monkeypatch.setattr(runner, "expert_episode", flaky)
     assert R.main(_args(tmp_path, env_id="PhoneOnBase-v1", num_episodes=2)) == 0
     data = json.loads((tmp_path / "out.json").read_text())
     a, b = data["episodes"]
@@ -68,30 +71,41 @@ def test_unknown_env_id_is_a_clear_error(tmp_path):
         R.main(_args(tmp_path, env_id="Nope-v1"))
 
 
-def test_refine_auto_snaps_the_shipped_models_to_their_demos():
-    """--refine auto (the default), for each task: shipped models are refined by the demos they were trained on (their
-    folder's demos.h5), so `-e all` runs every task as `-e ID` would; a user's --checkpoint, another policy or
-    --refine none are not; --data chooses the demos."""
-    from pathlib import Path
+def test_refine_auto_snaps_the_shipped_models_to_their_demos(tmp_path):
+    """--refine auto (the default), for each task: models with their training demos beside them (demos.h5: the
+    shipped ones) are refined by them, so `-e all` runs every task as `-e ID` would; models without, or --refine
+    none, are not; --demos chooses the demos. No "auto" is left, and the flow steps are the checkpoints'."""
+    from ms_imagine.policies.imagine import ImagineOptions, ImaginePolicy
 
     shipped = str(L.CHECKPOINT_DIR / "rlbench" / L.SHIPPED_DEMOS)
+    mine = tmp_path / "mine"  # the shipped models without their demos
+    mine.mkdir()
+    for kind in ("pick", "place"):
+        (mine / f"{kind}.pt").symlink_to(L.CHECKPOINT_DIR / "rlbench" / f"{kind}.pt")
 
-    def resolved(**kw):
-        args = R.Args(**kw)
-        return {e: (a.refine, a.data) for e in R.resolve_env_ids(args.env_id) for a in [R.resolve_refine(args, e)]}
+    def resolved(env_id="StackWine-v1", **kw):
+        out = {}
+        for e in R.resolve_env_ids(env_id):
+            o = ImaginePolicy.resolve(ImagineOptions(**kw), e)
+            assert o.flow_steps == 20 and "auto" not in vars(o).values(), o
+            out[e] = (o.refine, o.demos)
+        return out
 
     assert resolved() == {"StackWine-v1": ("demos", shipped)}  # the quickstart's task
     assert set(resolved(env_id="rlbench").values()) == {("demos", shipped)}
     every = resolved(env_id="all")
-    for env_id, (refine, data) in every.items():
-        demos = L.shipped_models(env_id) / L.SHIPPED_DEMOS
-        assert (refine, data) == (("demos", str(demos)) if demos.is_file() else ("none", None)), env_id
+    for env_id, (refine, demos) in every.items():
+        beside = L.shipped_models(env_id) / L.SHIPPED_DEMOS
+        assert (refine, demos) == (("demos", str(beside)) if beside.is_file() else ("none", None)), env_id
         assert every[env_id] == resolved(env_id=env_id)[env_id]  # a task set does not change a task's policy
     assert resolved(env_id="PickPart-v1") == {"PickPart-v1": ("none", None)}  # its models ship no demos
-    assert resolved(checkpoint="runs/mine") == {"StackWine-v1": ("none", None)}
-    assert resolved(refine="none") == resolved(policy="pose") == {"StackWine-v1": ("none", None)}
-    assert resolved(checkpoint="runs/mine", data="mine.h5") == {"StackWine-v1": ("demos", "mine.h5")}
-    assert resolved(refine="demos") == {"StackWine-v1": ("demos", shipped)} and Path(shipped).is_file()
+    assert resolved(checkpoint=str(mine)) == {"StackWine-v1": ("none", None)}
+    assert resolved(refine="none") == {"StackWine-v1": ("none", None)}
+    assert resolved(checkpoint=str(mine), demos=shipped) == {"StackWine-v1": ("demos", shipped)}
+    with pytest.raises(UsageError, match="--refine demos needs --demos"):
+        resolved(checkpoint=str(mine), refine="demos")
+    with pytest.raises(UsageError, match="--demos is for --refine demos; this is --refine none"):
+        resolved(refine="none", demos=shipped)
 
 
 def test_the_shipped_demos_are_the_shipped_models_training_set():
@@ -133,8 +147,11 @@ def test_imagine_policy_end_to_end_with_tiny_checkpoint(phone_training_set, tmp_
                  image_dir=str(tmp_path / "img"))
     assert R.main(args) == 0
     data = json.loads((tmp_path / "out.json").read_text())
-    assert JSON_KEYS <= set(data) and data["policy"] == "imagine"
-    assert set(data["checkpoint"]) == {"pick", "place"}
+    assert JSON_KEYS <= set(data) and data["policy"] == "imagine" and data["policy_label"] == "imagine"
+    options = data["policy_options"]
+    assert options["checkpoint"] == str(ckpt) and options["refine"] == "none" and options["flow_steps"] == 5
+    assert {Path(p).parent.name for p in data["files"]} == {"pick", "place"}  # the training folders' files
+    assert all(len(h) == 64 for h in data["files"].values())  # sha256
     assert data["demos"] == 2  # the phone training set's two demos, read from the checkpoints' data summary
     (ep,) = data["episodes"]
     assert ep["error"] is None, ep["error"]
@@ -142,15 +159,14 @@ def test_imagine_policy_end_to_end_with_tiny_checkpoint(phone_training_set, tmp_
     assert ep.get("image") and (tmp_path / "img" / "PhoneOnBase-v1" / f"run0_seed{R.TEST_SEED}.png").is_file()
 
 
-def test_imagine_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(monkeypatch):
+def test_the_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(monkeypatch):
     """The best-ranked grasp is out of reach (2 m away): its pre-pick cannot be planned, so the agent goes on to the
     next candidate, which succeeds; place and preplace come from their first candidates."""
-    from types import SimpleNamespace
-
     import gymnasium as gym
     import numpy as np
 
     from ms_imagine.eval import agents
+    from ms_imagine.policies import Keyframe, KeyframePolicy
     from ms_imagine.execution.executor import KeyframeExecutor, to_sapien
     from ms_imagine.geometry import pose_to_matrix
 
@@ -161,14 +177,14 @@ def test_imagine_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(m
     def truth(stage):
         return pose_to_matrix(base.keyframe_tcp_poses()[stage])[0].numpy().astype(np.float64)
 
-    class TwoGrasps:
-        def predict_pick(self, cloud_b, text, steps=None, candidates=1):
+    class TwoGrasps(KeyframePolicy):
+        def predict_pick(self, P_b, instruction):
             far = truth("pick")
             far[0, 3] += 2.0
-            return SimpleNamespace(pose=far, extra={"alternatives": [SimpleNamespace(pose=truth("pick"))]})
+            return Keyframe("pick", far, alternatives=[Keyframe("pick", truth("pick"))])
 
-        def predict_place(self, pa, pb, text, tcp, stage, steps=None, candidates=1):
-            return SimpleNamespace(pose=truth(stage), extra={"alternatives": []})
+        def predict_place(self, P_a, P_b, instruction, tcp, stage):
+            return Keyframe(stage, truth(stage))
 
     tried = []
     pick = KeyframeExecutor.pick
@@ -178,7 +194,7 @@ def test_imagine_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(m
         return pick(self, pose)
 
     monkeypatch.setattr(KeyframeExecutor, "pick", spy)
-    res = agents.ImagineAgent(TwoGrasps(), candidates=2).run_episode(env)
+    res = agents.KeyframeAgent(TwoGrasps()).run_episode(env)
     env.close()
     assert len(tried) == 2 and tried[0] > tried[1] + 1.9
     assert res.exec.failed_stage is None and res.exec.success, res.exec.message
@@ -208,8 +224,11 @@ def test_sparse_video_recorder_renders_every_kth_step(tmp_path):
 
 
 def test_the_eval_table_puts_each_policy_beside_its_paper_row(capsys):
-    """The direct-pose baseline beside the paper's RPDiff, the expert beside the paper's expert."""
+    """The direct-pose baseline beside the paper's RPDiff, the expert beside the paper's expert (each policy's
+    declared paper_row); a policy that declares none has no paper column."""
+    from ms_imagine.policies import policy_class
+
     res = dict(env_id="PhoneOnBase-v1", success_once=0.5, std_err=0.1, success_at_end=0.5, episode_len=100.0)
-    for policy, paper in (("pose", "62.67"), ("expert", "98.67"), ("imagine", "90.67")):
-        R.print_table([res], policy)
+    for policy, paper in (("pose", "62.67"), ("expert", "98.67"), ("imagine", "90.67"), ("match", "-")):
+        R.print_table([res], policy_class(policy).paper_row)
         assert capsys.readouterr().out.rstrip().endswith(paper), policy

@@ -39,7 +39,8 @@ def _eval(env_id: str, seed: int, tmp_path) -> dict:
     from ms_imagine.eval import run as R
 
     path = tmp_path / f"eval{seed}.json"
-    args = R.Args(env_id=env_id, policy="expert", num_episodes=1, seed=seed, camera_size=48, quiet=True, json=str(path))
+    args = R.make_args(env_id=env_id, policy="expert", num_episodes=1, seed=seed, camera_size=48, quiet=True,
+                       json=str(path))
     assert R.main(args) == 0
     (ep,) = json.loads(path.read_text())["episodes"]
     return ep

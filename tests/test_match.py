@@ -58,7 +58,7 @@ def test_a_match_on_a_training_episode_reproduces_its_keyframes(phone_training_s
     assert np.linalg.norm(grasp.pose[:3, 3] - want[:3, 3]) < 0.002
     assert _angle_deg(grasp.pose[:3, :3] @ want[:3, :3].T) < 1.0
     assert grasp.extra["demo"] == pick.source and grasp.extra["fit"] > 0.95
-    assert len(grasp.extra["alternatives"]) == 1
+    assert len(grasp.alternatives) == 1
     tcp = np.eye(4)
     for kind in ("preplace", "place"):
         s = by_kind[kind]
@@ -89,14 +89,20 @@ def test_an_unseen_instruction_falls_back_to_the_demos_with_the_most_words_in_co
     assert [d.sample.episode_id for d in policy._candidates("place", "place: put the plate in the red rack")] == [0]
 
 
-def test_eval_match_needs_its_data(tmp_path):
+def test_eval_match_uses_the_shipped_demos_or_needs_its_own(tmp_path):
+    """--policy match registers to the demo set shipped beside the task's models, as the refinement does; a task
+    that ships none needs --demos, and a --demos that is not there is refused."""
     from ms_imagine.eval import run as R
+    from ms_imagine.policies import loading as L
+    from ms_imagine.policies.match import MatchOptions, MatchPolicyRun
     from ms_imagine.usage import UsageError
 
-    with pytest.raises(UsageError, match="--policy match needs --data"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", policy="match", num_episodes=1, quiet=True))
-    with pytest.raises(UsageError, match="--data .*no such file"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", policy="match", data=str(tmp_path / "no.h5"), quiet=True))
+    resolved = MatchPolicyRun.resolve(MatchOptions(), "PhoneOnBase-v1")
+    assert resolved.demos == str(L.CHECKPOINT_DIR / "rlbench" / L.SHIPPED_DEMOS)
+    with pytest.raises(UsageError, match="--policy match needs --demos .*PickPart-v1 ships no demo set"):
+        R.main(R.make_args(env_id="PickPart-v1", policy="match", num_episodes=1, quiet=True))
+    with pytest.raises(UsageError, match="--demos .*no such file"):
+        R.main(R.make_args(env_id="PhoneOnBase-v1", policy="match", demos=str(tmp_path / "no.h5"), quiet=True))
 
 
 def test_icp_refinement_pulls_a_perturbed_fit_onto_the_imagined_cloud():
@@ -129,8 +135,8 @@ def test_eval_poses_scores_the_match_policy_on_its_own_demos_near_zero(phone_tra
     from ms_imagine.eval import poses as E
 
     out = tmp_path / "poses.json"
-    assert E.main(E.Args(data=str(phone_training_set), policy="match", demos=str(phone_training_set), limit=3,
-                         json=str(out))) == 0
+    assert E.main(E.make_args(data=str(phone_training_set), policy="match", demos=str(phone_training_set), limit=3,
+                              json=str(out))) == 0
     data = json.loads(out.read_text())
     assert {r["kind"] for r in data["samples"]} == {"pick", "preplace", "place"}
     for r in data["samples"]:
@@ -162,7 +168,7 @@ def _demo_refined(imagined, demo_candidates, fit_margin=0.15, metric="pose", ave
 
     def ranked(*a, **k):
         best, *rest = [_imagination(c.kind, c.motion, c.extra["fit"], c.pose) for c in demo_candidates]
-        best.extra["alternatives"] = rest
+        best.alternatives = rest
         return best
 
     policy = SimpleNamespace(info={}, kinds=("pick", "place"), gripper={"points": _l_shape(300)},
@@ -184,7 +190,7 @@ def test_demo_refinement_takes_the_demo_nearest_the_imagination_among_the_well_f
     policy = _demo_refined(imagined, [flipped, good, poor])
     out = policy.predict_place(P_b, P_b, "put it there", np.eye(4), stage="place")
     np.testing.assert_allclose(out.motion, right)
-    assert [a.extra["fit"] for a in out.extra["alternatives"]] == [0.97]
+    assert [a.extra["fit"] for a in out.alternatives] == [0.97]
     assert out.extra["imagined"] is imagined and 0 < out.extra["snap_mm"] < 20
     strict = _demo_refined(imagined, [flipped, good, poor], fit_margin=0.0)
     assert strict.predict_place(P_b, P_b, "put it there", np.eye(4)).extra["fit"] == 0.97
@@ -269,7 +275,7 @@ def test_the_agent_tells_which_way_the_grasp_settled_from_one_look(truth):
     import torch
     from mani_skill.utils.structs.pose import Pose
 
-    from eval.agents import ImagineAgent
+    from ms_imagine.eval.agents import KeyframeAgent
     from ms_imagine.geometry import matrix_to_quat
 
     rng = np.random.default_rng(truth)
@@ -285,7 +291,7 @@ def test_the_agent_tells_which_way_the_grasp_settled_from_one_look(truth):
     moved = transform_points(now @ settles[truth] @ invert_transform(executed), first[:, :3])
     seen = moved[moved[:, 1] < moved[:, 1].mean() + 0.01]  # one side of it
     seen = seen + rng.normal(0, 0.001, seen.shape)
-    agent = ImagineAgent(SimpleNamespace())
+    agent = KeyframeAgent(SimpleNamespace(reobserve=False, grasp_settle=True))
     looks = []
     agent._clouds = lambda env: looks.append(1) or {"b": seen}
     R = torch.as_tensor(now[:3, :3])[None]
@@ -298,28 +304,35 @@ def test_the_agent_tells_which_way_the_grasp_settled_from_one_look(truth):
 
 
 def test_eval_refine_demos_needs_the_demos(tmp_path):
-    from ms_imagine.eval import poses as E
-    from ms_imagine.eval import loading as L
+    """The refinement's options belong to --refine demos, and it needs a demo set; eval and eval-poses say so the
+    same way (one policy, one set of checks)."""
     from ms_imagine.eval import run as R
+    from ms_imagine.policies import loading as L
+    from ms_imagine.policies.imagine import ImagineOptions, ImaginePolicy
     from ms_imagine.usage import UsageError
 
-    own = str(L.CHECKPOINT_DIR / "rlbench")  # as --checkpoint: a user's models, whose demos eval does not know
-    with pytest.raises(UsageError, match="--refine demos needs --data"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", checkpoint=own, refine="demos", num_episodes=1, quiet=True))
-    with pytest.raises(UsageError, match="--data is for --policy match or --refine demos"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", refine="none", data=str(tmp_path / "x.h5"), num_episodes=1,
-                      quiet=True))
-    with pytest.raises(UsageError, match="--refine demos is for --policy imagine"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", policy="pose", refine="demos", data="x.h5", quiet=True))
+    own = tmp_path / "own"  # a user's models, without their demos beside them
+    own.mkdir()
+    for kind in ("pick", "place"):
+        (own / f"{kind}.pt").symlink_to(L.CHECKPOINT_DIR / "rlbench" / f"{kind}.pt")
+
+    def resolve(**kw):
+        return ImaginePolicy.resolve(ImagineOptions(**kw), "PhoneOnBase-v1")
+
     with pytest.raises(UsageError, match="--refine demos needs --demos"):
-        E.main(E.Args(data=str(tmp_path / "x.h5"), refine="demos"))
+        resolve(checkpoint=str(own), refine="demos")
+    with pytest.raises(UsageError, match="--demos is for --refine demos; this is --refine none"):
+        resolve(refine="none", demos=str(tmp_path / "x.h5"))
     with pytest.raises(UsageError, match="--refine-metric is for --refine demos"):
-        R.main(R.Args(env_id="PhoneOnBase-v1", refine="none", refine_metric="chamfer", quiet=True))
+        resolve(refine="none", refine_metric="chamfer")
     with pytest.raises(UsageError, match="--refine-average is for --refine demos"):
-        E.main(E.Args(data=str(tmp_path / "x.h5"), refine="none", refine_average=True))
-    for kw in (dict(refine="none"), dict(policy="expert"), dict(refine="demos", data="x.h5", reobserve=True)):
-        with pytest.raises(UsageError, match="--grasp-settle is for --policy match or --refine demos"):
-            R.main(R.Args(env_id="PhoneOnBase-v1", grasp_settle=True, quiet=True, **kw))
+        resolve(checkpoint=str(own), refine_average=True)
+    with pytest.raises(UsageError, match="--grasp-settle is for --refine demos; this is --refine none"):
+        resolve(refine="none", grasp_settle=True)
+    with pytest.raises(UsageError, match="--grasp-settle is for a place planned from the first observation"):
+        resolve(grasp_settle=True, reobserve=True)
+    with pytest.raises(UsageError, match="--demos .*no such file"):
+        R.main(R.make_args(env_id="PhoneOnBase-v1", refine="demos", demos=str(tmp_path / "x.h5"), quiet=True))
 
 
 def test_the_match_policy_keeps_the_most_recently_used_observed_clouds(monkeypatch):
@@ -416,7 +429,8 @@ def test_the_settling_of_a_demo_episode_goes_with_its_grasp_and_a_set_without_it
     from types import SimpleNamespace
 
     from ms_imagine.dataset import Sample, grasp_settling
-    from ms_imagine.eval.run import check_settling_known
+    from ms_imagine.policies.loading import settling_warnings
+    from ms_imagine.policies.match import MatchOptions, MatchPolicyRun
     from ms_imagine.policy.match import MatchPolicy
 
     obj = np.concatenate([_l_shape(800), np.full((800, 3), 0.5)], 1).astype(np.float32)
@@ -438,7 +452,9 @@ def test_the_settling_of_a_demo_episode_goes_with_its_grasp_and_a_set_without_it
             np.testing.assert_allclose(settle, S, atol=1e-6)
     grasp = MatchPolicy(samples).predict_pick(obj, "put it")
     np.testing.assert_allclose(grasp.extra["settle"], S, atol=1e-6)
-    agent = SimpleNamespace(settle=True)
-    assert check_settling_known(agent, MatchPolicy(samples), "E-v1") == []
-    assert "records no grasp settling" in check_settling_known(agent, MatchPolicy(episode(0, False)), "E-v1")[0]
-    assert check_settling_known(SimpleNamespace(settle=False), MatchPolicy(episode(0, False)), "E-v1") == []
+    assert settling_warnings(MatchPolicy(samples), "E-v1") == []
+    assert "records no grasp settling" in settling_warnings(MatchPolicy(episode(0, False)), "E-v1")[0]
+    env = SimpleNamespace(unwrapped=SimpleNamespace(spec=SimpleNamespace(id="E-v1")))
+    unsettled = MatchPolicy(episode(0, False))
+    assert MatchPolicyRun(unsettled, MatchOptions(grasp_settle=True)).warnings(env)  # the policy warns ...
+    assert MatchPolicyRun(unsettled, MatchOptions()).warnings(env) == []  # ... only where it would settle

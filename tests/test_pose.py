@@ -97,7 +97,7 @@ def test_pose_loss_is_zero_only_for_the_true_velocity(toy):
 
 
 def test_pose_model_trains_loads_and_is_its_own_policy(tmp_path, toy):
-    from ms_imagine.eval.loading import load_policy
+    from ms_imagine.policies.loading import load_policy
 
     pick_pt = train_main(TrainArgs(data=[toy[0]], kind="pick", steps=3, out=tmp_path / "pick", batch_size=2,
                                    num_points=64, predicts="pose", quiet=True))["model"]
@@ -122,7 +122,7 @@ def test_pose_model_trains_loads_and_is_its_own_policy(tmp_path, toy):
 def test_the_shipped_pose_models_are_the_rlbench_tasks_default():
     """`ms-imagine eval --policy pose` on an RLBench task loads ms_imagine/checkpoints/rlbench_pose (the task's
     MODELS + "_pose"), trained on the six tasks' demos; the imagination default is a different folder."""
-    from ms_imagine.eval.loading import load_policy, shipped_models
+    from ms_imagine.policies.loading import load_policy, shipped_models
 
     folder = shipped_models("StackWine-v1", "pose")
     assert folder is not None and folder.name == "rlbench_pose"

@@ -1,4 +1,5 @@
-"""The README's "From demos to an evaluated policy" block runs as written (with small sizes), in a fresh folder."""
+"""The README's commands run as written: "From demos to an evaluated policy" (with small sizes, in a fresh folder),
+and "Evaluate your own policy" (the example policy, from the repository root)."""
 
 import json
 import os
@@ -31,5 +32,26 @@ def test_readme_flow_runs_as_written(tmp_path):
     for name, policy in (("imagine.json", "imagine"), ("refined.json", "imagine"), ("match.json", "match")):
         data = json.loads((flow / name).read_text())
         assert data["policy"] == policy and len(data["episodes"]) == 1
-    assert json.loads((flow / "refined.json").read_text())["refine"] == "demos"
+    assert json.loads((flow / "refined.json").read_text())["policy_label"] == "imagine+demos"
     assert "success_once" in out.stdout
+
+
+def test_readme_own_policy_command_runs_as_written(tmp_path):
+    """The example policy from outside the package, through `ms-imagine eval`, one episode: the same loop and JSON
+    (its options and its file's label recorded), run from the repository root as the README says."""
+    text = README.read_text()
+    m = re.search(r"<!-- readme-own-policy[^>]*-->\s*```bash\n(.*?)\n```", text, re.S)
+    assert m, "README.md lost its readme-own-policy block"
+    command = m.group(1).strip()
+    assert command == "ms-imagine eval -e PhoneOnBase-v1 --policy examples/centroid_policy.py:CentroidPolicy -n 1"
+    out_json = tmp_path / "own.json"
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    out = subprocess.run(["bash", "-c", f"{command} --quiet --json {out_json}"], cwd=README.parent,
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    data = json.loads(out_json.read_text())
+    assert data["policy"] == "examples/centroid_policy.py:CentroidPolicy" and data["policy_label"] == "centroid"
+    assert data["policy_options"] == {"grasp_depth": 0.02, "preplace_height": 0.05}
+    (ep,) = data["episodes"]
+    assert ep["error"] is None, ep["error"]  # it ran: grasp, preplace, place
+    assert set(ep["keyframe_steps"]) == {"pick", "preplace", "place"}, ep

@@ -201,30 +201,29 @@ def test_open_microwave_threshold():
         e.close()
 
 
-def test_imagine_agent_runs_every_cycle_with_oracle_policy(env):
-    """Multi-cycle / screw-place tasks through ImagineAgent with a policy that answers the ground truth: the agent
+def test_the_agent_runs_every_cycle_with_oracle_policy(env):
+    """Multi-cycle / screw-place tasks through KeyframeAgent with a policy that answers the ground truth: the agent
     re-observes at the start of each cycle, asks for each cycle's pick and place key-frames with that cycle's
     language, and the episode succeeds."""
-    from types import SimpleNamespace
-
-    from ms_imagine.eval.agents import ImagineAgent
+    from ms_imagine.eval.agents import KeyframeAgent
     from ms_imagine.geometry import pose_to_matrix
+    from ms_imagine.policies import Keyframe, KeyframePolicy
 
     base = env.unwrapped
     if base.num_cycles == 1 and base.EXEC_CONFIG.place_motion == "transport":
         pytest.skip("single-cycle transport task: covered by tests/test_eval.py")
     asked = []
 
-    class Oracle:
-        def predict_pick(self, cloud_b, text, steps=None, candidates=1):
-            asked.append(("pick", text))
-            return SimpleNamespace(pose=pose_to_matrix(base.keyframe_tcp_poses()["pick"])[0].numpy())
+    class Oracle(KeyframePolicy):
+        def predict_pick(self, P_b, instruction):
+            asked.append(("pick", instruction))
+            return Keyframe("pick", pose_to_matrix(base.keyframe_tcp_poses()["pick"])[0].numpy())
 
-        def predict_place(self, pa, pb, text, tcp, stage, steps=None, candidates=1):
-            asked.append((stage, text))
-            return SimpleNamespace(pose=pose_to_matrix(base.keyframe_tcp_poses()[stage])[0].numpy())
+        def predict_place(self, P_a, P_b, instruction, tcp, stage):
+            asked.append((stage, instruction))
+            return Keyframe(stage, pose_to_matrix(base.keyframe_tcp_poses()[stage])[0].numpy())
 
-    agent = ImagineAgent(Oracle())
+    agent = KeyframeAgent(Oracle())
     renders = []
     clouds = agent._clouds
     agent._clouds = lambda e: renders.append(base.cycle) or clouds(e)

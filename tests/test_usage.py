@@ -49,13 +49,16 @@ def assert_usage_error(out, *words):
 
 
 def test_eval_flags_of_another_policy_are_refused():
-    assert_usage_error(run("eval", "--policy", "expert", "--data", "x.h5"), "--data", "--policy match")
+    assert_usage_error(run("eval", "--policy", "expert", "--demos", "x.h5"), "--demos", "--policy imagine / match",
+                       "of --policy expert (its options: none)")
+    assert_usage_error(run("eval", "--policy", "match", "--refine", "demos"), "--refine", "--policy imagine",
+                       "its options: --demos, --candidates, --grasp-settle")
     assert_usage_error(run("eval", "--policy", "match", "--checkpoint", "ck"), "--checkpoint",
                        "--policy imagine / pose")
     # a task without shipped models needs --checkpoint (MugTree-v1 declares no MODELS)
     assert_usage_error(run("eval", "-e", "MugTree-v1", "--policy", "pose"), "--checkpoint",
                        "no shipped --policy pose models for MugTree-v1")
-    assert_usage_error(run("eval", "-e", "all", "--policy", "pose"), "--checkpoint", "MugTree-v1")
+    assert_usage_error(run("eval", "-e", "all", "--policy", "pose"), "--checkpoint", "no shipped --policy pose models")
     # the shipped RLBench models are imagination models: not a pose baseline
     shipped = Path(__file__).resolve().parent.parent / "ms_imagine" / "checkpoints" / "rlbench"
     assert_usage_error(run("eval", "--policy", "pose", "--checkpoint", shipped, "-n", "1"),
@@ -64,7 +67,7 @@ def test_eval_flags_of_another_policy_are_refused():
 
 def test_every_declared_model_folder_is_shipped():
     """A task's MODELS names a folder of ms_imagine/checkpoints with both models, which load as its eval default."""
-    from ms_imagine.eval.loading import CHECKPOINT_DIR, shipped_models
+    from ms_imagine.policies.loading import CHECKPOINT_DIR, shipped_models
     from ms_imagine.tasks.registry import task_class, task_ids
 
     declared = {e: task_class(e).MODELS for e in task_ids() if task_class(e).MODELS}
@@ -80,7 +83,7 @@ def test_missing_and_unreadable_inputs_are_one_line(tmp_path, phone_training_set
     garbage.write_bytes(b"\x00not hdf5")
     assert_usage_error(run("train", "--data", tmp_path / "none.h5", "--out", tmp_path / "a"), "--data", "no such file")
     assert_usage_error(run("train", "--data", garbage, "--out", tmp_path / "b"), "--data", "HDF5")
-    assert_usage_error(run("eval", "--checkpoint", tmp_path / "no_such_dir"), "--checkpoint", "no pick checkpoint")
+    assert_usage_error(run("eval", "--checkpoint", tmp_path / "no_such_dir"), "--checkpoint", "no pick or place checkpoint")
     ck = tmp_path / "bad_ck"
     ck.mkdir()
     (ck / "pick.pt").write_bytes(b"garbage")
@@ -91,7 +94,7 @@ def test_missing_and_unreadable_inputs_are_one_line(tmp_path, phone_training_set
 
 
 def test_pick_and_place_checkpoints_swapped(tmp_path):
-    from ms_imagine.eval.loading import CHECKPOINT_DIR
+    from ms_imagine.policies.loading import CHECKPOINT_DIR
 
     ck = tmp_path / "swapped"
     ck.mkdir()

@@ -77,13 +77,14 @@ class DemoRefinedPolicy:
         return self.policy.instructions(kind)
 
     def _pool(self, best: Imagination) -> list[Imagination]:
-        ranked = [best, *best.extra.pop("alternatives")]
+        ranked = [best, *best.alternatives]
         return [d for d in ranked if d.extra["fit"] >= ranked[0].extra["fit"] - self.fit_margin]
 
     def _snapped(self, imagined: Imagination, pool: list[Imagination], distance, t0: float) -> Imagination:
         order = sorted(pool, key=distance)
         best = order[0]
-        best.extra.update(alternatives=order[1:], imagined=imagined, snap_mm=1000 * distance(best))
+        best.alternatives = order[1:]
+        best.extra.update(imagined=imagined, snap_mm=1000 * distance(best))
         best.seconds = imagined.seconds + time.perf_counter() - t0
         return best
 
@@ -117,7 +118,7 @@ class DemoRefinedPolicy:
 
     def _averaged(self, best: Imagination, xyz: np.ndarray, tcp: np.ndarray) -> Imagination:
         """``best`` with its motion the rigid fit onto the mean of the agreeing demos' moved points (see above)."""
-        agree = [best, *(d for d in best.extra["alternatives"]
+        agree = [best, *(d for d in best.alternatives
                          if _distance(self.metric, d.motion, best.motion, xyz) <= AGREE)]
         motion = rigid_fit(xyz, np.mean([transform_points(d.motion, xyz) for d in agree], 0)).T
         return dataclasses.replace(best, pose=motion @ tcp, motion=motion, extra={**best.extra, "averaged": len(agree)})

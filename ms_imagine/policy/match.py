@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ms_imagine.dataset import Sample, conditioning_text, episodes_per_env, grasp_settling, read_training_set
+from ms_imagine.dataset import (Sample, conditioning_text, episodes_per_env, grasp_settling, read_training_set,
+                                tcp_in_gripper_attr)
 from ms_imagine.geometry import invert_transform, pick_action, place_action, transform_points
 from ms_imagine.point_registration import Fit, Prepared, prepare, register, register_parts
 
@@ -75,11 +76,8 @@ class MatchPolicy:
 
     @classmethod
     def from_training_set(cls, path: str | os.PathLike, **kw) -> "MatchPolicy":
-        import json
-
         samples, attrs = read_training_set(path)
-        tcp = attrs.get("tcp_in_gripper")
-        tcp = None if tcp is None else np.asarray(json.loads(tcp) if isinstance(tcp, str) else tcp).reshape(4, 4)
+        tcp = tcp_in_gripper_attr(attrs, path)
         summary = {"env_ids": sorted({s.env_id for s in samples}), "episodes_per_env": episodes_per_env(samples),
                    "texts": sorted({conditioning_text(s.kind, s.instruction) for s in samples})}
         info = {k: {"path": str(path), "step": None, "data_summary": summary} for k in ("pick", "place")}
@@ -177,7 +175,7 @@ class MatchPolicy:
     def _ranked(ims: list[Imagination], candidates: int) -> Imagination:
         ims = sorted(ims, key=lambda im: -im.extra["fit"])[:candidates]
         best = ims[0]
-        best.extra["alternatives"] = ims[1:]
+        best.alternatives = ims[1:]
         return best
 
     def predict_pick(self, P_b, instruction: str, *, steps: int | None = None, stage: str = "pick",

@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ms_imagine.dataset import conditioning_text, preprocess_cloud
+from ms_imagine.policies.base import Keyframe
 from ms_imagine.geometry import METRES_PER_RADIAN, invert_transform, rigid_fit, transform_points
 
 from .actions import pick_pose_world, place_motion_world, place_tcp_world, translation
@@ -38,8 +39,8 @@ def auto_device(device: str | torch.device = "auto") -> torch.device:
 
 
 @dataclass
-class Imagination:
-    """One prediction.  Arrays are float64 numpy.
+class Imagination(Keyframe):
+    """One prediction (a Keyframe, with what was imagined).  Arrays are float64 numpy.
 
     pose: (4, 4) world TCP pose to go to (pick: the grasp; place / preplace: the TCP pose that puts the object there).
     motion: (4, 4) world rigid motion of object b (place / preplace; identity for pick).
@@ -50,9 +51,7 @@ class Imagination:
     parts are (a confidence signal).  seconds: wall time of the call.
     """
 
-    kind: str
-    pose: np.ndarray
-    motion: np.ndarray
+    motion: np.ndarray  # (required here: the imagination always has one)
     generated: np.ndarray
     generated_world: np.ndarray
     pa: np.ndarray
@@ -63,8 +62,6 @@ class Imagination:
     fit_rmse_b: float
     steps: int
     text: str
-    seconds: float = 0.0
-    extra: dict = field(default_factory=dict)
 
 
 def _cloud(x, name: str) -> torch.Tensor:
@@ -177,10 +174,9 @@ class Policy:
     def _ranked(ims: list[Imagination]) -> Imagination:
         """The consensus imagination: the one whose action (pick: the TCP pose; place: the object's motion) is nearest
         to the others' (median distance, 1 rad counted as 5 cm), with the others, nearest first, in
-        extra["alternatives"].  Independent draws scatter around the model's answer; the medoid is the least noisy
+        alternatives.  Independent draws scatter around the model's answer; the medoid is the least noisy
         of them, and on a symmetric object it sits in the mode most draws chose."""
         if len(ims) == 1:
-            ims[0].extra["alternatives"] = []
             return ims[0]
         T = np.stack([im.pose if im.kind == "pick" else im.motion for im in ims])
         dt = np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=-1)
@@ -190,7 +186,7 @@ class Policy:
         score = np.nanmedian(d, axis=1)
         order = [ims[i] for i in np.argsort(score, kind="stable")]
         best = order[0]
-        best.extra["alternatives"] = order[1:]
+        best.alternatives = order[1:]
         return best
 
     # --- the two calls -------------------------------------------------------------------------------------------
@@ -199,7 +195,7 @@ class Policy:
         """Grasp pose (world TCP, (4, 4)) for object cloud P_b (n, 6), and the imagined cloud.
 
         candidates > 1 generates that many in one batch (independent point draws and noise) and returns the consensus
-        one (`_ranked`), with the rest, nearest first, in extra["alternatives"] (e.g. for an agent to try when a grasp
+        one (`_ranked`), with the rest, nearest first, in its alternatives (e.g. for an agent to try when a grasp
         cannot be reached)."""
         if self.pick_model is None:
             raise RuntimeError("this Policy has no pick model")
@@ -230,7 +226,7 @@ class Policy:
             pb_w = torch.cat([pb_c[k, :, :3].double() + c_b, pb_c[k, :, 3:].double()], 1)
             ims.append(Imagination("pick", pose.numpy(), np.eye(4), gen[k].numpy(), world.numpy(), pa_w.numpy(),
                                    pb_w.numpy(), fa.T[k].numpy(), T_bs[k].numpy(), float(fa.rmse[k]),
-                                   float(fb.rmse[k]), steps, text, seconds))
+                                   float(fb.rmse[k]), steps, text, seconds=seconds))
         return self._ranked(ims)
 
     def predict_place(self, P_a, P_b, instruction: str, current_tcp_pose, *, stage: str = "place",
@@ -271,5 +267,5 @@ class Policy:
             pb_w = torch.cat([pb_c[k, :, :3].double() + c_b, pb_c[k, :, 3:].double()], 1)
             ims.append(Imagination(stage, pose.numpy(), motion.numpy(), gen[k].numpy(), world.numpy(), pa_w.numpy(),
                                    pb_w.numpy(), T_a.numpy(), T_b.numpy(), float(fa.rmse[k]), float(fb.rmse[k]), steps,
-                                   text, seconds))
+                                   text, seconds=seconds))
         return self._ranked(ims)

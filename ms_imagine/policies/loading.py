@@ -1,10 +1,11 @@
-"""What the evaluation commands load, and the checks on it: the model folders (a --checkpoint or each task's shipped
-models), the policies they hold, and the demo sets a policy registers to. `ms-imagine eval`, `eval-poses` and
-`eval-pickpart` import it; user mistakes are UsageErrors, before any work.
+"""What the policies load, and the checks on it: the model folders (a --checkpoint or each task's shipped models),
+the models they hold, and the demo sets a policy registers to. The policies of this folder, and `ms-imagine
+eval-pickpart`, import it; user mistakes are UsageErrors, before any work.
 """
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Optional
 
@@ -100,32 +101,22 @@ def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine:
     return loaded
 
 
-def uses_demo_set(policy: str, refine: str, refine_metric: str, flag: str, path: Optional[str],
-                  refine_average: bool = False) -> bool:
-    """Whether the policy registers to the demo set of ``flag`` (--policy match, --refine demos); a demo-set flag
-    that does not fit the policy, or a missing one, is a UsageError (eval's --data, eval-poses' --demos)."""
-    for name, used in (("--refine-metric", refine_metric != "pose"), ("--refine-average", refine_average)):
-        if used and refine != "demos":
-            raise UsageError(f"{name} is for --refine demos; this is --refine {refine}")
-    if refine == "demos" and policy != "imagine":
-        raise UsageError(f"--refine demos is for --policy imagine; this is --policy {policy}")
-    uses = policy == "match" or refine == "demos"
-    if path is not None and not uses:
-        raise UsageError(f"{flag} is for --policy match or --refine demos; this is --policy {policy}")
-    if uses and path is None:
-        raise UsageError(f"{'--policy match' if policy == 'match' else '--refine demos'} needs {flag} (a training "
-                         f"set from `ms-imagine demos convert`)")
-    return uses
-
-
 def demo_policy(flag: str, path: str):
     """The MatchPolicy of the training set at ``path`` (the --policy match baseline, and --refine demos); a missing
-    or unreadable file is a UsageError naming ``flag``."""
+    or unreadable file is a UsageError naming ``flag``. One per file and process: it is deterministic, so every task
+    and run of an evaluation shares it (and the registrations it has cached)."""
+    path = input_file(flag, path)
+    stat = Path(path).stat()
+    return _demo_policy(flag, str(Path(path).resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=4)
+def _demo_policy(flag: str, path: str, mtime_ns: int, size: int):
     from ms_imagine.dataset import TrainingSetError
     from ms_imagine.policy.match import MatchPolicy
 
     try:
-        return MatchPolicy.from_training_set(input_file(flag, path))
+        return MatchPolicy.from_training_set(path)
     except TrainingSetError as e:
         raise UsageError(f"{flag}: {e}") from None
 
@@ -137,6 +128,14 @@ def check_demos_cover(flag: str, path: str, demos, env_ids) -> None:
     if missing:
         raise UsageError(f"{flag} {path} has no demos of {', '.join(missing)} (it holds {', '.join(held)}); "
                          f"give a training set with demos of every task evaluated")
+
+
+def settling_warnings(demos, env_id: str) -> list[str]:
+    """A warning where a place planned for the settled grasp cannot be: the demo set records no settling of the task."""
+    if demos.knows_settling(env_id):
+        return []
+    return [f"{env_id}: the demo set records no grasp settling (converted without held poses): the place is planned "
+            f"for the object held rigidly as it lay; reconvert it with `ms-imagine demos convert`"]
 
 
 def input_paths(folders) -> list[Path]:

@@ -1,0 +1,190 @@
+"""`--policy imagine`: the Imagination Policy (ms_imagine.policy.Policy), refined by its demos where they ship.
+
+Each task resolves its own defaults: the models are the task's shipped ones (ms_imagine/checkpoints/MODELS, the
+task's MODELS) unless --checkpoint names others, and --refine auto refines each key-frame by the demos
+(ms_imagine.policy.demo_refine) where a demo set is given (--demos) or lies beside the models (demos.h5), else not
+at all. So `-e all` runs every task as `-e ID` would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import numpy as np
+import tyro
+
+from ms_imagine.usage import UsageError, at_least
+
+from .base import Keyframe, KeyframePolicy
+
+__all__ = ["ImagineOptions", "ImaginePolicy", "ModelPolicy", "model_folder", "model_files", "flow_steps_of"]
+
+
+@dataclass
+class ImagineOptions:
+    checkpoint: Optional[str] = None
+    """folder holding the pick and place checkpoints (pick.pt / place.pt, or training folders pick/ and place/);
+    default: each task's shipped models"""
+    refine: Literal["auto", "none", "icp", "demos"] = "auto"
+    """demos: snap each key-frame to the nearest of those registered from the demos of --demos; icp: refine each
+    Kabsch fit by registering the observed cloud onto the imagined one; auto, for each task: demos where --demos
+    is given or the models have their demos beside them (demos.h5), else none"""
+    demos: Optional[str] = None
+    """--refine demos: the training set (`ms-imagine demos convert`) whose demos it registers to (default: demos.h5
+    beside the models)"""
+    refine_metric: Literal["pose", "chamfer"] = "pose"
+    """--refine demos: the distance to the imagined key-frame: pose (centroid + 5 cm per radian) or chamfer (blind
+    to turns about an axis of symmetry)"""
+    refine_average: bool = False
+    """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged
+    frame)"""
+    flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
+    """Euler steps per generation (default: the checkpoints' config; --steps is a deprecated alias)"""
+    candidates: int = 8
+    """generations per key-frame (one batch): the consensus one is executed, the others tried where it cannot be
+    planned"""
+    reobserve: bool = False
+    """render again after the grasp and plan the place from the object as held"""
+    grasp_settle: bool = False
+    """--refine demos (without --reobserve): plan the place for the object settled in the hand as the grasp's demos'
+    objects did when their fingers closed (where they settled differently, one render after the lift tells which
+    way); default: held rigidly as it lay"""
+
+
+def model_folder(checkpoint: Optional[str], env_id: str, policy: str) -> str:
+    """--checkpoint, else the task's shipped models of ``policy`` (a UsageError where there are none)."""
+    from .loading import model_folders
+
+    return model_folders(checkpoint, [env_id], policy)[env_id]
+
+
+def flow_steps_of(folder: str) -> Optional[int]:
+    """The Euler steps the models of ``folder`` generate with by default (their configs' sample_steps), where the
+    pick and place models agree."""
+    from ms_imagine.policy.checkpoint import CheckpointError, load_checkpoint
+
+    from .loading import checkpoint_paths
+
+    steps = set()
+    try:
+        for path in checkpoint_paths(folder, required=False).values():
+            steps.add(load_checkpoint(path)["config"].get("sample_steps"))
+    except (FileNotFoundError, CheckpointError, ValueError) as e:
+        raise UsageError(f"--checkpoint: {e}") from None
+    return steps.pop() if len(steps) == 1 else None
+
+
+def model_files(folder: str) -> list[Path]:
+    """The checkpoint files of a model folder."""
+    from .loading import input_paths
+
+    return [p for p in input_paths([folder]) if p.is_file() and p.suffix != ".h5"]
+
+
+class ModelPolicy(KeyframePolicy):
+    """A policy of trained pick and place models (ms_imagine.policy.Policy, or one that wraps it)."""
+
+    def __init__(self, model, options):
+        self.model, self.options = model, options
+        self.reobserve = options.reobserve
+        self.grasp_settle = getattr(options, "grasp_settle", False)
+        self.kinds = model.kinds
+
+    def predict_pick(self, P_b, instruction: str) -> Keyframe:
+        return self.model.predict_pick(P_b, instruction, candidates=self.options.candidates)
+
+    def predict_place(self, P_a, P_b, instruction: str, tcp: np.ndarray, stage: str) -> Keyframe:
+        return self.model.predict_place(P_a, P_b, instruction, tcp, stage=stage, candidates=self.options.candidates)
+
+    def warnings(self, env) -> list[str]:
+        """Key-frame texts of this task that the models were not trained on, or a task they never saw."""
+        from ms_imagine.dataset import conditioning_text
+
+        out = []
+        base = env.unwrapped
+        for kf in base.keyframes(0):
+            kind = "pick" if kf.kind == "pick" else "place"
+            known = self.model.instructions(kind)
+            text = conditioning_text(kf.kind, kf.instruction)
+            if known and text not in known:
+                out.append(f"{base.spec.id}: the {kind} checkpoint was not trained on {text!r}")
+        envs = {k for info in self.model.info.values() for k in ((info or {}).get("data_summary") or {}).get("env_ids", {})}
+        if envs and base.spec.id not in envs:
+            out.append(f"{base.spec.id}: the checkpoint was trained on {sorted(envs)} only")
+        return out
+
+    def demo_count(self, env_id: str) -> Optional[int]:
+        """The demos of env_id the models learned from (every model the same), None where unknown."""
+        from ms_imagine.dataset import demos_of_task
+
+        counts = {demos_of_task(v.get("data_summary"), env_id) for v in self.model.info.values()}
+        return counts.pop() if len(counts) == 1 else None
+
+
+class ImaginePolicy(ModelPolicy):
+    """The Imagination Policy (see the module docstring)."""
+
+    name = "imagine"
+    Options = ImagineOptions
+    paper_row = "imagine"
+
+    @classmethod
+    def resolve(cls, options: ImagineOptions, env_id: str) -> ImagineOptions:
+        from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy
+
+        at_least("--candidates", options.candidates, 1)
+        at_least("--flow-steps", options.flow_steps, 1)
+        folder = model_folder(options.checkpoint, env_id, "imagine")
+        beside = Path(folder) / SHIPPED_DEMOS
+        refine = options.refine
+        if refine == "auto":
+            refine = "demos" if options.demos is not None or beside.is_file() else "none"
+        demos = options.demos
+        if refine == "demos":
+            demos = demos if demos is not None else (str(beside) if beside.is_file() else None)
+            if demos is None:
+                raise UsageError(f"--refine demos needs --demos (a training set from `ms-imagine demos convert`): "
+                                 f"{folder} has no {SHIPPED_DEMOS} beside its models")
+            check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
+        else:
+            for flag, given in (("--demos", demos is not None), ("--refine-metric", options.refine_metric != "pose"),
+                                ("--refine-average", options.refine_average),
+                                ("--grasp-settle", options.grasp_settle)):
+                if given:
+                    raise UsageError(f"{flag} is for --refine demos; this is --refine {refine}")
+        if options.grasp_settle and options.reobserve:
+            raise UsageError("--grasp-settle is for a place planned from the first observation; --reobserve sees the "
+                             "object as held")
+        steps = options.flow_steps if options.flow_steps is not None else flow_steps_of(folder)
+        return dataclasses.replace(options, checkpoint=folder, refine=refine, demos=demos, flow_steps=steps)
+
+    @classmethod
+    def files(cls, options: ImagineOptions) -> list[Path]:
+        return model_files(options.checkpoint) + ([Path(options.demos)] if options.refine == "demos" else [])
+
+    @classmethod
+    def label(cls, options: ImagineOptions) -> str:
+        parts = ["imagine"] + ([options.refine] if options.refine != "none" else [])
+        parts += [name for name, on in (("chamfer", options.refine_metric != "pose"),
+                                        ("average", options.refine_average), ("settle", options.grasp_settle),
+                                        ("reobserve", options.reobserve)) if on]
+        return "+".join(parts)
+
+    @classmethod
+    def create(cls, options: ImagineOptions, env_id: str, seed: int) -> "ImaginePolicy":
+        from .loading import demo_policy, load_policy
+
+        demos = demo_policy("--demos", options.demos) if options.refine == "demos" else None
+        model = load_policy(options.checkpoint, seed, options.flow_steps, options.refine, "imagine", required=False,
+                            demos=demos, refine_metric=options.refine_metric, refine_average=options.refine_average)
+        return cls(model, options)
+
+    def warnings(self, env) -> list[str]:
+        from .loading import settling_warnings
+
+        demos = getattr(self.model, "demos", None)  # (the refinement's demo set)
+        settle = settling_warnings(demos, env.unwrapped.spec.id) if self.grasp_settle and demos is not None else []
+        return super().warnings(env) + settle

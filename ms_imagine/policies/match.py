@@ -1,0 +1,88 @@
+"""`--policy match`: the training-free match policy (ms_imagine.policy.match): the observed clouds registered to
+the demos of a training set, the best-registered demo's key-frame reused. Default demo set: the one shipped beside
+the task's models (demos.h5), as the refinement of `--policy imagine` uses."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ms_imagine.usage import UsageError, at_least
+
+from .base import Keyframe, KeyframePolicy
+
+__all__ = ["MatchOptions", "MatchPolicyRun"]
+
+
+@dataclass
+class MatchOptions:
+    demos: Optional[str] = None
+    """the training set (`ms-imagine demos convert`) whose demos it registers to (default: the task's shipped demo
+    set, demos.h5 beside its shipped models)"""
+    candidates: int = 8
+    """matches per key-frame: the best one is executed, the others tried where it cannot be planned"""
+    grasp_settle: bool = False
+    """plan the place for the object settled in the hand as the grasp's demo's object did when its fingers closed
+    (where the candidates' demos settled differently, one render after the lift tells which way); default: held
+    rigidly as it lay"""
+
+
+class MatchPolicyRun(KeyframePolicy):
+    """The match policy (see the module docstring)."""
+
+    name = "match"
+    Options = MatchOptions
+
+    def __init__(self, demos, options: MatchOptions):
+        self.demos, self.options = demos, options
+        self.grasp_settle = options.grasp_settle
+
+    @classmethod
+    def resolve(cls, options: MatchOptions, env_id: str) -> MatchOptions:
+        from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy, shipped_models
+
+        at_least("--candidates", options.candidates, 1)
+        demos = options.demos
+        if demos is None:
+            folder = shipped_models(env_id)
+            shipped = folder / SHIPPED_DEMOS if folder is not None else None
+            if shipped is None or not shipped.is_file():
+                raise UsageError(f"--policy match needs --demos (a training set from `ms-imagine demos convert`): "
+                                 f"{env_id} ships no demo set")
+            demos = str(shipped)
+        check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
+        return dataclasses.replace(options, demos=demos)
+
+    @classmethod
+    def files(cls, options: MatchOptions) -> list[Path]:
+        return [Path(options.demos)]
+
+    @classmethod
+    def label(cls, options: MatchOptions) -> str:
+        return "match+settle" if options.grasp_settle else "match"
+
+    @classmethod
+    def create(cls, options: MatchOptions, env_id: str, seed: int) -> "MatchPolicyRun":
+        from .loading import demo_policy
+
+        return cls(demo_policy("--demos", options.demos), options)  # (deterministic: the seed has no use)
+
+    def predict_pick(self, P_b, instruction: str) -> Keyframe:
+        return self.demos.predict_pick(P_b, instruction, candidates=self.options.candidates)
+
+    def predict_place(self, P_a, P_b, instruction: str, tcp: np.ndarray, stage: str) -> Keyframe:
+        return self.demos.predict_place(P_a, P_b, instruction, tcp, stage=stage, candidates=self.options.candidates)
+
+    def warnings(self, env) -> list[str]:
+        from .loading import settling_warnings
+
+        return settling_warnings(self.demos, env.unwrapped.spec.id) if self.grasp_settle else []
+
+    def demo_count(self, env_id: str) -> Optional[int]:
+        from ms_imagine.dataset import demos_of_task
+
+        return demos_of_task(self.demos.info["pick"].get("data_summary"), env_id)
