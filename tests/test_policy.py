@@ -714,3 +714,55 @@ def test_policy_kinds_name_the_models_it_holds(trained_toy):
     assert trained_toy.kinds == ("pick", "place")
     assert Policy(place=trained_toy.place_model).kinds == ("place",)
     assert Policy(pick=trained_toy.pick_model, gripper=trained_toy.gripper).kinds == ("pick",)
+
+
+def test_a_moving_average_of_the_weights_is_kept_resumed_and_shipped(tmp_path, toy_pick):
+    """ema_power > 0: model.pt holds the moving average (checkpoint.pt the last weights and the average, for
+    --resume); the decay warms up as diffusion policy's EMAModel does; a resumed run goes on with its average."""
+    import torch
+
+    from ms_imagine.policy.train import ema_decay
+
+    cfg = get_config("cpu", ema_power=2 / 3)
+    assert ema_decay(cfg, 0) == 0.0 and 0.99 < ema_decay(cfg, 1500) < 0.993 and ema_decay(cfg, 10**9) == 0.9999
+    common = dict(data=[toy_pick], kind="pick", batch_size=2, num_points=64, quiet=True, set=("ema_power=0.6667",))
+    whole = train_main(Args(steps=12, out=tmp_path / "whole", **common))
+    train_main(Args(steps=6, out=tmp_path / "parts", **common))
+    parts = train_main(Args(steps=12, out=tmp_path / "parts", resume=True, **common))
+    shipped, last = load_checkpoint(whole["model"]), load_checkpoint(whole["checkpoint"])
+    assert shipped["extra"]["weights"] == "ema" and int(last["extra"]["ema"]["n_averaged"]) == 12
+    averaged = {k.removeprefix("module."): v for k, v in last["extra"]["ema"].items() if k.startswith("module.")}
+    assert averaged.keys() == shipped["model"].keys()
+    for k, v in shipped["model"].items():
+        torch.testing.assert_close(v, averaged[k])
+    assert any(not torch.equal(v, last["model"][k]) for k, v in shipped["model"].items())  # not the last weights
+    assert int(load_checkpoint(parts["checkpoint"])["extra"]["ema"]["n_averaged"]) == 12  # 6, then 6 more
+    plain = load_checkpoint(train_main(Args(steps=3, out=tmp_path / "plain", **{**common, "set": ()}))["model"])
+    assert plain["extra"]["weights"] == "last"
+
+
+def test_a_validation_loss_on_held_out_samples_goes_to_the_metrics(tmp_path, toy_pick):
+    """--val-data: every --val-every steps (and at the end) metrics.jsonl gets the flow loss on the held-out samples,
+    the same draws each time (the loss of unchanged weights is the same), for the weights and their average; the
+    training's own random stream is not touched by it; a file given as --data too is refused."""
+    import json
+
+    held_out = make_toy_set(tmp_path / "val.h5", samples_per_task=1, objects=["hammer", "wrench"],
+                            num_object_points=400, seed=7)
+    common = dict(data=[toy_pick], kind="pick", steps=12, batch_size=2, num_points=64, quiet=True)
+    with_val = train_main(Args(out=tmp_path / "a", val_data=[held_out], val_every=5, set=("ema_power=0.6667",),
+                               **common))
+    rows = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    val = [r for r in rows if "val_loss" in r]
+    assert [r["step"] for r in val] == [5, 10, 12]
+    assert all(np.isfinite(r["val_loss"]) and np.isfinite(r["val_loss_ema"]) for r in val)
+    without = train_main(Args(out=tmp_path / "b", set=("ema_power=0.6667",), **common))
+    a, b = load_checkpoint(with_val["checkpoint"])["model"], load_checkpoint(without["checkpoint"])["model"]
+    assert all(np.array_equal(a[k].numpy(), b[k].numpy()) for k in a)  # validation changed nothing in training
+    from ms_imagine.policy.train import Trainer
+
+    trainer = Trainer(Args(out=tmp_path / "c", val_data=[held_out], **common))
+    trainer.build()
+    assert trainer.validate() == trainer.validate()  # the same draws
+    with pytest.raises(UsageError, match="--val-data: a file given as --data too"):
+        train_main(Args(out=tmp_path / "d", val_data=[toy_pick], **common))

@@ -141,6 +141,11 @@ class ImagineConfig:
     """Linear lr warm-up steps."""
     grad_clip: float = 1.0
     """Gradient-norm clip (0 disables)."""
+    ema_power: float = 0.0
+    """> 0: keep an exponential moving average of the weights, with decay 1 - (1 + updates)^-ema_power (diffusion
+    policy's EMAModel warm-up; 2/3 there), capped at ema_max_decay; model.pt then holds the average. 0: off."""
+    ema_max_decay: float = 0.9999
+    """The moving average's largest decay."""
     augment_keep_min: float = 1.0
     """Random-downsampling augmentation (the paper trains with it): each training draw keeps a uniform fraction in
     [augment_keep_min, 1] of a cloud's voxelised points, frames included, as the pick-part protocol does at test time;
@@ -195,6 +200,10 @@ class ImagineConfig:
             bad("encoder_frame", self.encoder_frame, 'the pose baseline expresses its target in PCA frames: use "pca"')
         if self.language not in _LANGUAGES:
             bad("language", self.language, f"must be one of {_LANGUAGES}")
+        if not 0.0 <= self.ema_power <= 10.0:
+            bad("ema_power", self.ema_power, "must be in [0, 10] (0: no moving average)")
+        if not 0.0 <= self.ema_max_decay < 1.0:
+            bad("ema_max_decay", self.ema_max_decay, "must be in [0, 1)")
         if self.lr_schedule not in _SCHEDULES:
             bad("lr_schedule", self.lr_schedule, f"must be one of {_SCHEDULES}")
         if self.encoder == "pvcnn" and len(self.encoder_resolutions) != len(self.encoder_channels):
@@ -246,7 +255,8 @@ class ImagineConfig:
 
     # Fields that do not change the network's weights: a checkpoint may be used with other values of these.
     NON_ARCH_FIELDS = ("name", "voxel_size", "sample_steps", "batch_size", "lr", "weight_decay", "lr_schedule",
-                       "lr_min_ratio", "warmup_steps", "grad_clip", "dropout", "clip_path", "augment_keep_min")
+                       "lr_min_ratio", "warmup_steps", "grad_clip", "dropout", "clip_path", "augment_keep_min",
+                       "ema_power", "ema_max_decay")
 
 
 # The paper (Experiments): 2048 points per cloud, PVCNN encoders with 64-d output, CLIP -> 32, 32-d time and mask
