@@ -38,7 +38,7 @@ from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, choice, output_
                               raise_if_interrupted, seed_range, write_json)
 
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; evaluation seeds start here
-SETTLE_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
+FINAL_HOLD_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
 DEFAULT_POLICY = "imagine"
 
 O = TypeVar("O")
@@ -182,7 +182,7 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
     try:
         result = agent.run_episode(log)
         failed_stage = result.exec.failed_stage
-        for _ in range(SETTLE_STEPS):
+        for _ in range(FINAL_HOLD_STEPS):
             log.step(_hold_action(env))
     except Exception as e:  # noqa: BLE001 - one broken episode must not end the evaluation
         error = f"{type(e).__name__}: {e}"

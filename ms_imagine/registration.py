@@ -5,7 +5,8 @@
 in SAPIEN, ManiSkill or mplib. So ``import ms_imagine`` registers a gymnasium spec per task whose entry point imports
 ``ms_imagine.tasks`` on the first ``gym.make`` (the way gymnasium registers its own envs by entry-point strings);
 ``ms_imagine.tasks`` then registers every task with ManiSkill's ``register_env``, which replaces these specs with
-ManiSkill's own. The env ids and time limits are read from the ``@register_env(...)`` lines of the task files.
+ManiSkill's own (after dropping these, which it tells by their entry point's module). The env ids and time limits are read from the
+``@register_env(...)`` lines of the task files.
 """
 
 from __future__ import annotations
@@ -15,9 +16,7 @@ import importlib.util
 from functools import partial
 from pathlib import Path
 
-__all__ = ["declared_tasks", "register_lazily", "drop_lazy_specs"]
-
-_LAZY: set[str] = set()
+__all__ = ["declared_tasks", "register_lazily"]
 
 
 def _tasks_dir() -> Path:
@@ -70,13 +69,4 @@ def register_lazily() -> None:
             additional_wrappers=(WrapperSpec("MSTimeLimit", "mani_skill.utils.registration:TimeLimitWrapper",
                                              dict(max_episode_steps=steps)),),
         )
-        _LAZY.add(env_id)
 
-
-def drop_lazy_specs() -> None:
-    """Remove the lazy specs before ManiSkill registers the real ones (gymnasium would warn of an override)."""
-    import gymnasium as gym
-
-    for env_id in list(_LAZY):
-        gym.registry.pop(env_id, None)
-        _LAZY.discard(env_id)

@@ -8,7 +8,17 @@ attributes (see base.py). This package imports every module in the folder, so ad
 import importlib as _importlib
 import pkgutil as _pkgutil
 
-from ms_imagine.registration import drop_lazy_specs as _drop_lazy_specs
+
+def _drop_lazy_specs() -> None:
+    """Remove the specs ``import ms_imagine`` registered for this package's tasks (ms_imagine.registration: their
+    entry point imports this package) before ManiSkill registers the real ones: gymnasium would warn of an
+    override. They are told by their entry point's module, so this package does not import that one."""
+    import gymnasium as gym
+
+    for env_id, spec in list(gym.registry.items()):
+        if getattr(getattr(spec.entry_point, "func", None), "__module__", None) == "ms_imagine.registration":
+            gym.registry.pop(env_id)
+
 
 _drop_lazy_specs()
 

@@ -108,8 +108,8 @@ class MugTreeEnv(RealRobotTaskEnv):
     PAPER = {"imagine": {10: 80.0}, "stages": {"pick": 100.0, "place": 80.0}}  # place: of the picks
     MODELS = "real_robot"
     # the released mug swings on the branch: hold, then wait (at most 60 more steps) until it rests
-    EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, hold_steps=40, settle_max_steps=60,
-                                      settle_rest=(_REST_LIN, _REST_ANG))
+    EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, hold_steps=40, rest_max_steps=60,
+                                      rest_speed=(_REST_LIN, _REST_ANG))
 
     INSTRUCTIONS = (
         "hang the mug on the mug tree",

@@ -77,7 +77,7 @@ class PourBallEnv(RealRobotTaskEnv):
     PAPER_ORDER = 9
     PAPER = {"imagine": {10: 93.3}, "stages": {"pick": 93.3, "place": 100.0}}  # place: of the picks
     MODELS = "real_robot"
-    # pour: keep holding the cup at the place key-frame, and let the ball settle
+    # pour: keep holding the cup at the place key-frame, and let the ball come to rest
     EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, release=False, hold_steps=30)
 
     INSTRUCTIONS = (

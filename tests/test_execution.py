@@ -51,7 +51,7 @@ def test_eval_expert_and_demo_expert_agree(env_id, tmp_path):
     """Seed 1 (and seed 0 where the expert fails seed 1: it fails up to 2% of seeds, BENCHMARKS.md): the same
     outcome, the same key-frame steps and the same number of env steps from both commands; one of the two seeds is
     solved. (Seed 1 first: every task solves it, and the charger's seed 0 plans for a minute.)"""
-    from ms_imagine.eval.run import SETTLE_STEPS
+    from ms_imagine.eval.run import FINAL_HOLD_STEPS
 
     for seed in (1, 0):
         demo, ev = _demo(env_id, seed, tmp_path), _eval(env_id, seed, tmp_path)
@@ -60,7 +60,7 @@ def test_eval_expert_and_demo_expert_agree(env_id, tmp_path):
             assert ev["failed_stage"] is None and ev["error"] is None
             recorded = {kf["key"]: kf["step"] for kf in demo["keyframes"]}
             assert ev["keyframe_steps"] == recorded
-            assert ev["episode_len"] == demo["elapsed_steps"] + SETTLE_STEPS
+            assert ev["episode_len"] == demo["elapsed_steps"] + FINAL_HOLD_STEPS
             return
     pytest.fail(f"{env_id}: the expert solved neither seed 1 nor seed 0 ({ev['failed_stage']})")
 
@@ -90,6 +90,7 @@ def test_import_ms_imagine_registers_every_task_lazily():
     out = _fresh(code)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "StackWineEnv"
+    assert "Overriding environment" not in out.stderr  # the lazy specs were dropped before the real ones came
 
 
 def test_gym_make_with_the_package_prefix():

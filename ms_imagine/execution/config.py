@@ -23,7 +23,7 @@ class ExecConfig:
     """m, retreat along TCP -z after opening"""
     gripper_steps: int = 10
     """env steps to close / open the gripper"""
-    settle_steps: int = 8
+    motion_hold_steps: int = 8
     """env steps held at the end of each arm motion"""
     joint_vel_limits: float = 0.9
     joint_acc_limits: float = 0.9
@@ -55,11 +55,11 @@ class ExecConfig:
     hold_steps: int = 0
     """env steps to stay still at the end (after the retreat, or at the place pose without release), so that the scene
     comes to rest before success is read"""
-    settle_max_steps: int = 0
-    """after the last key-frame, stay still until the moved object is at rest (``settle_rest``), at most this many
+    rest_max_steps: int = 0
+    """after the last key-frame, stay still until the moved object is at rest (``rest_speed``), at most this many
     more env steps (a mug swinging on its branch)"""
-    settle_rest: tuple[float, float] = (0.02, 0.5)
-    """(m/s, rad/s) below which the moved object counts as at rest for ``settle_max_steps``"""
+    rest_speed: tuple[float, float] = (0.02, 0.5)
+    """(m/s, rad/s) below which the moved object counts as at rest for ``rest_max_steps``"""
     grasp_twins: bool = False
     """where a grasp's pre-pick or pick cannot be planned, try the same grasp turned 180 deg about its approach axis
     (the same parallel-jaw grasp; the wrist's joint range may allow only one), before the next candidate"""

@@ -3,7 +3,7 @@
     ex = KeyframeExecutor(env)                  # env: gym.make(..., control_mode="pd_joint_pos"), after reset
     ex.pick(pick_pose)                          # pre-pick, pick, close, lift
     ex.place(preplace_pose, place_pose)         # preplace, place, open, retreat  (or ex.place_screw(place_pose))
-    ex.settle()                                 # ExecConfig.settle_max_steps: wait for the moved object to rest
+    ex.wait_for_rest()                          # ExecConfig.rest_max_steps: wait for the moved object to rest
     result = ex.result()                        # ExecResult
 
 A stage that cannot be planned raises :class:`StageFailed` (its ``stage``: "pre_pick", "pick", "lift", "preplace",
@@ -18,7 +18,7 @@ Two ways to execute the approach and insertion moves (``ExecConfig.straight_line
   preplace poses are reached in an arm configuration chosen from the pick / place pose, from which the straight line
   to it is feasible, and pick, lift, place and retreat are straight TCP lines (chained IK every 4 mm) with load
   compensation. mplib's screw integrates the twist open loop and drifts 3-7 mm over a 10-16 cm move, and the PD arm
-  holding a load settles a few mm short of its targets: both are more than a slot's or a socket hole's clearance.
+  holding a load stops a few mm short of its targets: both are more than a slot's or a socket hole's clearance.
 
 Conventions: poses are sapien.Pose (or a batched ManiSkill Pose, sub-env 0) of the Panda TCP (``panda_hand_tcp``,
 z = approach, y = finger closing direction) in the world frame. CPU simulation, one sub-env. The planner's seed is the
@@ -129,7 +129,7 @@ class KeyframeExecutor:
         self.keyframe_steps: dict[str, int] = {}
         self.grasp_shift: Optional[tuple[float, float]] = None  # see pick()
         self.preplace_error: Optional[tuple[float, float]] = None  # see _reached_preplace()
-        # straight_lines: joint offset by which the PD arm holding its load settles short of its targets
+        # straight_lines: joint offset by which the PD arm holding its load stops short of its targets
         self._load_offset = np.zeros(len(self.solver.planner.move_group_joint_indices))
         self.obstacles = self._scene_obstacles() if obstacle_points is None else obstacle_points
         self.set_obstacles(include_moved=True)
@@ -202,14 +202,14 @@ class KeyframeExecutor:
             plan = None if line is None else line[0]
         if plan is None or self._unreachable(plan, pose):
             return False
-        self.solver.run(plan, refine=self.cfg.settle_steps)
+        self.solver.run(plan, refine=self.cfg.motion_hold_steps)
         for _ in range(2):  # corrective screws for the remaining drift
             if self._at(pose, tol_p, tol_r):
                 break
             fix = self.solver.plan_screw(pose, False, False)
             if fix is None:
                 break
-            self.solver.run(fix, refine=self.cfg.settle_steps)
+            self.solver.run(fix, refine=self.cfg.motion_hold_steps)
         return True
 
     def _unreachable(self, plan, pose: sapien.Pose) -> bool:
@@ -221,7 +221,7 @@ class KeyframeExecutor:
 
     def _line(self, pose: sapien.Pose, slow: float = 1.0, fixes: int = 2) -> bool:
         """Straight TCP line to ``pose`` (``PandaPlanner.plan_line``) at ``slow`` times its time-optimal duration,
-        load-compensated: the commanded path is shifted by the joint offset at which the arm settled at the end of
+        load-compensated: the commanded path is shifted by the joint offset at which the arm came to rest at the end of
         the previous lines, and the end is re-commanded (``fixes`` times at most) until the arm sits on it. Falls back
         to a straight screw move where the line has no IK solution."""
         plan = self.solver.plan_line(pose)
@@ -232,13 +232,13 @@ class KeyframeExecutor:
         if slow > 1.0 and len(pos) > 1:
             t = np.linspace(0, len(pos) - 1, int(np.ceil((len(pos) - 1) * slow)) + 1)
             pos = np.stack([np.interp(t, np.arange(len(pos)), pos[:, j]) for j in range(pos.shape[1])], 1)
-        self.solver.run(dict(position=pos + self._load_offset), refine=self.cfg.settle_steps)
+        self.solver.run(dict(position=pos + self._load_offset), refine=self.cfg.motion_hold_steps)
         for _ in range(fixes):
             err = pos[-1] - self.solver._qpos()[:dof]
             if np.abs(err).max() < 2e-4:
                 break
             self._load_offset += err
-            self.solver.run(dict(position=(pos[-1] + self._load_offset)[None]), refine=self.cfg.settle_steps)
+            self.solver.run(dict(position=(pos[-1] + self._load_offset)[None]), refine=self.cfg.motion_hold_steps)
         return True
 
     def _approach_for_line(self, target: sapien.Pose, above: sapien.Pose, attach: bool, then: sapien.Pose) -> bool:
@@ -270,7 +270,7 @@ class KeyframeExecutor:
                 r = solver.rrt(q_above, q0, True, attach,
                                accept=lambda r: not solver.path_collides(np.vstack([q0[idx], r["position"]]), attach))
                 if r is not None:
-                    solver.run(r, refine=self.cfg.settle_steps)  # (run skips an empty path: already there)
+                    solver.run(r, refine=self.cfg.motion_hold_steps)  # (run skips an empty path: already there)
                     return True
         return self._move(above, collide=True, attach=attach)
 
@@ -309,7 +309,7 @@ class KeyframeExecutor:
             plan = self.solver.plan_screw(lift, False, False) or self.solver.plan_rrt(lift, True, False)
             if plan is None:
                 raise StageFailed("lift")
-            self.solver.run(plan, refine=self.cfg.settle_steps)
+            self.solver.run(plan, refine=self.cfg.motion_hold_steps)
         self.grasp_shift = pose_gap(before, self._object_in_tcp())
 
     def _prepare_transport(self) -> bool:
@@ -419,10 +419,10 @@ class KeyframeExecutor:
                     sapien.Pose([pre.p[0], pre.p[1], z], pre.q)):
             self._move(via, collide=True, attach=attach)
 
-    def settle(self) -> None:
-        """Stay still until the moved object is at rest (cfg.settle_rest), at most cfg.settle_max_steps env steps."""
-        lin, ang = self.cfg.settle_rest
-        for _ in range(self.cfg.settle_max_steps):
+    def wait_for_rest(self) -> None:
+        """Stay still until the moved object is at rest (cfg.rest_speed), at most cfg.rest_max_steps env steps."""
+        lin, ang = self.cfg.rest_speed
+        for _ in range(self.cfg.rest_max_steps):
             if bool(self.base.moved_object.is_static(lin, ang)[0]):
                 break
             self._hold(1)

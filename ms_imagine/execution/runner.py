@@ -7,8 +7,8 @@
 ``run_keyframes`` runs every pick-place cycle of the task (``base.num_cycles``; one for most tasks). For cycle k it
 calls ``base.set_cycle(k)``, asks ``decide(k)`` (which may observe the scene: it runs right before the cycle is
 planned), builds a fresh executor around the cycle's placement and runs pick, then the place stage the task's
-``EXEC_CONFIG.place_motion`` names, then ``settle``. A pose may be a pose, a callable evaluated when the arm gets
-there, or :class:`Choices` (candidates, best first): a grasp whose pre-pick or pick cannot be planned gives way to
+``EXEC_CONFIG.place_motion`` names, then ``wait_for_rest``. A pose may be a pose, a callable evaluated when the arm
+gets there, or :class:`Choices` (candidates, best first): a grasp whose pre-pick or pick cannot be planned gives way to
 its 180-degree twin (``grasp_twins``) and then to the next candidate, and a preplace that cannot be planned to the
 next preplace candidate. A stage that still cannot be planned ends the episode: the result's ``failed_stage``
 names it (suffixed "_k" after cycle 0); an exception inside the planner does the same as "error: ...". Nothing
@@ -143,7 +143,7 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
                     ex.place_screw(place)
                 else:
                     _place_first_reachable(ex, preplace, place)
-            ex.settle()
+            ex.wait_for_rest()
         except StageFailed as f:
             failed = f.stage
         except Exception as e:  # noqa: BLE001 - a broken plan or IK must not kill a benchmark or an evaluation run
