@@ -196,6 +196,7 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
     if result is not None:  # the step at which each key-frame (of each cycle: "pick_1", ...) was reached
         ep["keyframe_steps"] = {k: int(v) for k, v in result.exec.keyframe_steps.items()}
         ep["held_after_pick"] = {k: bool(v) for k, v in result.exec.held_after_pick.items()}
+        ep["pose_chosen"] = dict(result.exec.pose_chosen)  # 0: the policy's first choice was reachable
         # the ground truth a policy planning from the first observation does not see (ExecResult.grasp_shift)
         ep["grasp_shift"] = {k: {"mm": round(mm, 3), "deg": round(deg, 3)}
                              for k, (mm, deg) in result.exec.grasp_shift.items()}
@@ -273,6 +274,10 @@ def evaluate_task(args: Args, env_id: str, record: dict, policies: list) -> dict
     out["success_once"] = float(np.mean(per_run)) if per_run else 0.0
     out["std_err"] = std_err(per_run) if len(per_run) > 1 else _binomial_se(out["success_once"], len(eps))
     out["interrupted"] = interrupted
+    # in how many episodes a policy's first choice could not be planned, per key-frame (its twin is another choice)
+    keys = sorted({k for e in eps for k in e.get("pose_chosen", {})})
+    out["first_choice_unreachable"] = {k: sum(e["pose_chosen"][k] != 0 for e in eps if k in e.get("pose_chosen", {}))
+                                       for k in keys}
     stages = sorted({k for e in out["episodes"] for k in e if k.endswith("_success")})
     if stages:
         out["stages"] = {k: float(np.mean([e.get(k, False) for e in out["episodes"]])) for k in stages}

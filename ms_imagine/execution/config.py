@@ -113,6 +113,10 @@ class ExecResult:
     preplace_error: dict = field(default_factory=dict)
     """(mm, deg) between the moved object and the task's preplace pose when the arm reached each preplace key-frame
     (before any contact), named by ``Keyframe.key``: how precisely the place was aimed"""
+    pose_chosen: dict = field(default_factory=dict)
+    """for each pick and preplace, named by ``Keyframe.key``: the index of the pose planned among those tried in
+    order (a pick's candidates, each then its twin; a preplace's candidates), None where none could be: 0 where the
+    policy's first choice was reachable (run_keyframes)"""
     elapsed_steps: int = 0
     info: dict = field(default_factory=dict)
     message: str = ""

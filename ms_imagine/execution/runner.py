@@ -64,10 +64,12 @@ def _as_choices(x) -> Choices:
     return x if isinstance(x, Choices) else Choices([x])
 
 
-def _pick_first_reachable(ex: KeyframeExecutor, pick) -> None:
+def _pick_first_reachable(ex: KeyframeExecutor, pick, chosen: dict, key: str) -> None:
     """ex.pick with each candidate (and its twin, with cfg.grasp_twins) in turn while its pre-pick or pick cannot be
-    planned: nothing is grasped then. Raises the last StageFailed when none can be."""
+    planned: nothing is grasped then. Raises the last StageFailed when none can be. chosen[key]: the index of the
+    pose executed among those tried (each candidate, then its twin), None while none could be planned."""
     choices = _as_choices(pick)
+    chosen[key], tried = None, 0
     while True:
         pose = to_sapien(choices())
         failure = None
@@ -75,11 +77,14 @@ def _pick_first_reachable(ex: KeyframeExecutor, pick) -> None:
             try:
                 ex.pick(p)
                 choices.executed = p
+                chosen[key] = tried
                 return
             except StageFailed as f:
                 if f.stage not in ("pre_pick", "pick"):
+                    chosen[key] = tried  # (planned; a later stage failed)
                     raise
                 failure = f
+                tried += 1
         if not choices.advance():
             raise failure
 
@@ -96,15 +101,22 @@ def _follow_preplace(place: Choices, preplace: sapien.Pose) -> None:
     place.index = min(range(len(poses)), key=lambda i: gap(poses[i]))
 
 
-def _place_first_reachable(ex: KeyframeExecutor, preplace, place) -> None:
+def _place_first_reachable(ex: KeyframeExecutor, preplace, place, chosen: dict, key: str) -> None:
     """ex.place, trying the next preplace candidate while the preplace pose cannot be planned, each with the place
-    candidate that continues it (_follow_preplace)."""
+    candidate that continues it (_follow_preplace). chosen[key]: the index of the preplace candidate planned, None
+    while none could be."""
     choices = preplace if isinstance(preplace, Choices) else None
+    chosen[key] = None
     while True:
         try:
-            return ex.place(preplace, place)
+            ex.place(preplace, place)
+            chosen[key] = choices.index if choices is not None else 0
+            return
         except StageFailed as f:
-            if f.stage != "preplace" or choices is None or not choices.advance():
+            if f.stage != "preplace":
+                chosen[key] = choices.index if choices is not None else 0  # (planned; a later stage failed)
+                raise
+            if choices is None or not choices.advance():
                 raise
             if isinstance(place, Choices):
                 _follow_preplace(place, to_sapien(choices()))
@@ -126,6 +138,7 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
     shifts: dict = {}
     aims: dict = {}
     held: dict = {}
+    chosen: dict = {}
     res = None
     for k in range(base.num_cycles):
         base.set_cycle(k)
@@ -136,13 +149,13 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
         held[pick_key] = False
         try:
             pick, preplace, place = decide(k)
-            _pick_first_reachable(ex, pick)
+            _pick_first_reachable(ex, pick, chosen, pick_key)
             held[pick_key] = bool(base.agent.is_grasping(base.moved_object)[0])
             if "place" in kinds:
                 if cfg.place_motion == "screw":
                     ex.place_screw(place)
                 else:
-                    _place_first_reachable(ex, preplace, place)
+                    _place_first_reachable(ex, preplace, place, chosen, _cycle_key("preplace", k))
             ex.wait_for_rest()
         except StageFailed as f:
             failed = f.stage
@@ -160,6 +173,7 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
     res.grasp_shift = shifts
     res.preplace_error = aims
     res.held_after_pick = held
+    res.pose_chosen = chosen
     return res
 
 
