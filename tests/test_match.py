@@ -326,7 +326,11 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
     with pytest.raises(UsageError, match="--refine-metric is for --refine demos"):
         resolve(refine="none", refine_metric="chamfer")
     with pytest.raises(UsageError, match="--refine-average is for --refine demos"):
-        resolve(checkpoint=str(own), refine_average=True)
+        resolve(checkpoint=str(own), refine="none", refine_average=True)
+    # with --refine auto the refinement's options apply where it refines: so -e all takes them as -e ID does
+    assert resolve(refine_average=True).refine_average and resolve(grasp_settle=True).grasp_settle
+    unrefined = ImaginePolicy.resolve(ImagineOptions(refine_average=True, grasp_settle=True), "PickPart-v1")
+    assert unrefined.refine == "none" and not unrefined.refine_average and not unrefined.grasp_settle
     with pytest.raises(UsageError, match="--grasp-settle is for --refine demos; this is --refine none"):
         resolve(refine="none", grasp_settle=True)
     with pytest.raises(UsageError, match="--grasp-settle is for a place planned from the first observation"):

@@ -40,7 +40,7 @@ class ImagineOptions:
     to turns about an axis of symmetry)"""
     refine_average: bool = False
     """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged
-    frame)"""
+    frame); with --refine auto, on the tasks it refines (as --refine-metric and --grasp-settle)"""
     flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
     """Euler steps per generation (default: the checkpoints' config; --steps is a deprecated alias)"""
     candidates: int = 8
@@ -149,6 +149,8 @@ class ImaginePolicy(ModelPolicy):
                 raise UsageError(f"--refine demos needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{folder} has no {SHIPPED_DEMOS} beside its models")
             check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
+        elif options.refine == "auto":  # the refinement's options apply where auto refines; here it does not
+            options = dataclasses.replace(options, refine_metric="pose", refine_average=False, grasp_settle=False)
         else:
             for flag, given in (("--demos", demos is not None), ("--refine-metric", options.refine_metric != "pose"),
                                 ("--refine-average", options.refine_average),
