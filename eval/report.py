@@ -83,7 +83,15 @@ class Evaluation:
 
     @property
     def label(self) -> str:
-        return POLICY_NAMES.get(self.policy, self.policy)
+        """The policy's name; for an evaluation of other test seeds than the protocol's (10000+), those seeds too (the
+        expert's evaluations are its seeds-0+ success rates)."""
+        from ms_imagine.eval.run import TEST_SEED
+
+        name = POLICY_NAMES.get(self.policy, self.policy)
+        seeds = sorted({t.get("seed", TEST_SEED) for t in self.tasks})
+        if self.policy == "expert" or seeds == [TEST_SEED]:
+            return name
+        return f"{name}, seeds {' / '.join(f'{s}+' for s in seeds)}"
 
 
 # ------------------------------------------------------------------------------------------------------ reading
