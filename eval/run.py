@@ -218,9 +218,9 @@ def _hold_action(env):
     return np.concatenate([qpos[:7], [gripper]]).astype(np.float32)
 
 
-def evaluate_task(args: Args, env_id: str, record: dict, policies: list) -> dict:
+def evaluate_task(args: Args, env_id: str, record: dict, policies: list, on_episode=None) -> dict:
     """All runs of one task (``policies``: one per run; ``record``: what the JSON says of the policy) -> the result
-    dict (JSON layout)."""
+    dict (JSON layout); ``on_episode(result so far)`` after each episode."""
     from tqdm import tqdm
 
     from ms_imagine.eval.agents import as_agent
@@ -255,6 +255,8 @@ def evaluate_task(args: Args, env_id: str, record: dict, policies: list) -> dict
                 ep.update(run=r, episode=i)
                 episodes.append(ep)
                 out["episodes"].append(ep)
+                if on_episode is not None:
+                    on_episode(summarised(out, interrupted=True))  # (not finished yet)
                 bar.set_postfix(success_once=np.mean([e["success_once"] for e in episodes]))
             bar.close()
             tqdm.write(f"{env_id} run {r}: " + "  ".join(f"{k}: {v:.4f}" for k, v in _summarise(episodes).items()))
@@ -266,6 +268,12 @@ def evaluate_task(args: Args, env_id: str, record: dict, policies: list) -> dict
             wrapped.close()
         else:
             env.close()
+    return summarised(out, interrupted)
+
+
+def summarised(out: dict, interrupted: bool) -> dict:
+    """A task's result with its summary (over the episodes it has so far) filled in."""
+    out = dict(out)
     eps = out["episodes"]
     out.update(_summarise(eps) if eps else dict(success_once=0.0, success_at_end=0.0, episode_len=0.0))
     # runs are the unit of the standard error (a run cut short by Ctrl-C counts with the episodes it has)
@@ -373,8 +381,15 @@ def main(args: Args) -> int:
             if missing:
                 raise UsageError(f"--policy {args.policy}: it has no {' or '.join(missing)} model for {e}")
     results = []
+
+    def layout(tasks: list[dict]) -> dict:
+        return tasks[0] if len(env_ids) == 1 else dict(policy=args.policy, tasks=tasks)
+
+    def written(partial: dict) -> None:  # the JSON as episodes finish: a crash keeps what was done
+        write_json(args.json, layout(results + [partial]))
+
     for env_id in env_ids:
-        res = evaluate_task(args, env_id, records[env_id], policies.pop(env_id))
+        res = evaluate_task(args, env_id, records[env_id], policies.pop(env_id), written if args.json else None)
         results.append(res)
         stages = "".join(f"  {k}: {v:.4f}" for k, v in res.get("stages", {}).items())  # multi-stage tasks
         print(f"{env_id}: success_once: {res['success_once']:.4f} +- {res['std_err']:.4f}  "
@@ -384,7 +399,7 @@ def main(args: Args) -> int:
     if len(results) > 1:
         print_table(results, cls.paper_row)
     if args.json:
-        write_json(args.json, results[0] if len(results) == 1 else dict(policy=args.policy, tasks=results))
+        write_json(args.json, layout(results))
         print(f"wrote {args.json}" + (" (replacing the earlier file)" if replaced else ""))
         if len(results) > 1:
             from ms_imagine.eval.plots import success_bar_chart

@@ -179,6 +179,28 @@ def test_interrupted_eval_keeps_its_episodes_and_exits_130(tmp_path):
     assert data["interrupted"] and 1 <= len(data["episodes"]) < 20
 
 
+def test_a_killed_eval_keeps_the_episodes_it_finished(tmp_path):
+    """The JSON is written (atomically) as episodes finish: a process killed outright (SIGKILL: nothing of it runs
+    after) leaves every episode it had finished, marked as not finished."""
+    js = tmp_path / "r.json"
+    proc = subprocess.Popen([CLI, "eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "-n", "20", "--json", str(js)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while time.time() - t0 < 240 and not js.is_file():
+            time.sleep(0.2)
+        assert js.is_file(), "no episode finished in 240 s"
+        proc.kill()
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    data = json.loads(js.read_text())
+    assert data["interrupted"] and 1 <= len(data["episodes"]) < 20
+    assert data["episodes"][0]["seed"] == 10000 and data["episodes"][0]["success_once"]
+
+
 def test_a_ctrl_c_swallowed_by_a_finaliser_is_raised_at_the_next_check():
     # Python drops an exception raised in __del__ (SAPIEN's Scene.__del__ runs on every reconfiguring reset)
     script = """if True:
