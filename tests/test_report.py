@@ -136,3 +136,35 @@ def test_a_refined_evaluation_is_its_own_row(tmp_path):
     main = tables(evals, {})["main"]
     assert "| Imagination Policy, refined by the demos (ms-imagine) | 10 | 75.0" in main
     assert "| Imagination Policy, refined by the demos, averaged and settled (ms-imagine) | 10 | 75.0" in main
+
+
+def test_same_as_compares_the_episodes_of_the_same_task_run_and_seed(tmp_path):
+    """--same-as: 0 where every shared episode repeats its success, failed stage and key-frame steps; 1 with a line
+    per difference where one does not; a usage error where no episode is shared."""
+    import subprocess
+    import sys
+
+    def write(name: str, flags: list[dict]) -> Path:
+        eps = _episodes(flags)
+        for i, e in enumerate(eps):
+            e.update(seed=10000 + i, keyframe_steps={"pick": 50 + i})
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({**_task("PhoneOnBase-v1", flags), "episodes": eps, "seed": 10000}))
+        return path
+
+    ref = write("ref", [{"success": True}, {"success": False}])
+    same = write("same", [{"success": True}, {"success": False}])
+    other = write("other", [{"success": True}, {"success": True}])
+
+    def report(*argv):
+        return subprocess.run([sys.executable, "-m", "ms_imagine.eval.report", *map(str, argv)], capture_output=True,
+                              text=True)
+
+    out = report(same, "--same-as", ref)
+    assert out.returncode == 0 and "2 episodes compared" in out.stdout and "all the same" in out.stdout, out
+    out = report(other, "--same-as", ref)
+    assert out.returncode == 1 and "seed 10001: success_once True here, False there" in out.stdout, out
+    elsewhere = tmp_path / "elsewhere.json"
+    elsewhere.write_text(json.dumps({**json.loads(ref.read_text()), "env_id": "StackWine-v1"}))
+    out = report(other, "--same-as", elsewhere)
+    assert out.returncode == 2 and "no episode of the same task, run and seed" in out.stderr, out
