@@ -78,6 +78,11 @@ class Args(Generic[O]):
     """write per-episode imagination PNGs here (default: next to the videos or the JSON)"""
     quiet: bool = False
     """no progress bar"""
+    num_procs: int = 1
+    """worker processes (ManiSkill's name): the runs of every task are dealt to them, each run in one process with
+    its own simulator and policy, so the JSON is the serial one's; a worker that dies has its run tried once more"""
+    resume: bool = False
+    """continue the evaluation of --json: the runs it finished are kept, the others run (again, whole)"""
 
 
 def _given_policy(argv: list[str]) -> str:
@@ -218,9 +223,9 @@ def _hold_action(env):
     return np.concatenate([qpos[:7], [gripper]]).astype(np.float32)
 
 
-def evaluate_task(args: Args, env_id: str, record: dict, policies: list, on_episode=None) -> dict:
-    """All runs of one task (``policies``: one per run; ``record``: what the JSON says of the policy) -> the result
-    dict (JSON layout); ``on_episode(result so far)`` after each episode."""
+def run_unit(args: Args, env_id: str, policy, r: int, on_episode=None, bar: bool = True) -> dict:
+    """Run r of one task with its policy (a unit of work: a fresh env, so it runs alike in any process) ->
+    {"run", "episodes", "warnings", "interrupted"}; ``on_episode(episode)`` after each."""
     from tqdm import tqdm
 
     from ms_imagine.eval.agents import as_agent
@@ -235,40 +240,190 @@ def evaluate_task(args: Args, env_id: str, record: dict, policies: list, on_epis
                                       save_on_reset=True)
     log = StepLog(wrapped)
     images = image_root(args)
-    out = dict(env_id=env_id, **record, num_episodes=args.num_episodes, runs=args.runs, seed=args.seed,
-               policy_seed=args.policy_seed, camera_size=args.camera_size, demos=policies[0].demo_count(env_id),
-               episodes=[], warnings=[])
-    interrupted = False
+    out = dict(run=r, episodes=[], warnings=[], interrupted=False)
+    agent = as_agent(policy)
     try:
-        for r, policy in enumerate(policies):
-            agent = as_agent(policy)
-            episodes = []
-            bar = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True, disable=args.quiet)
-            for i in bar:
-                if r == 0 and i == 0:
-                    log.reset(seed=args.seed)
-                    for w in policy.warnings(env):
-                        warnings.warn(w)
-                        out["warnings"].append(w)
-                img = Path(images) / env_id / f"run{r}_seed{args.seed + i}.png" if images else None
-                ep = run_episode(env, log, agent, args.seed + i, max_steps, img)
-                ep.update(run=r, episode=i)
-                episodes.append(ep)
-                out["episodes"].append(ep)
-                if on_episode is not None:
-                    on_episode(summarised(out, interrupted=True))  # (not finished yet)
-                bar.set_postfix(success_once=np.mean([e["success_once"] for e in episodes]))
-            bar.close()
-            tqdm.write(f"{env_id} run {r}: " + "  ".join(f"{k}: {v:.4f}" for k, v in _summarise(episodes).items()))
+        progress = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True,
+                        disable=args.quiet or not bar)
+        for i in progress:
+            seed = args.seed + i
+            if r == 0 and i == 0:
+                log.reset(seed=seed)
+                for w in policy.warnings(env):
+                    warnings.warn(w)
+                    out["warnings"].append(w)
+            if video:
+                wrapped.name_next_episode(f"run{r}_seed{seed}")
+            img = Path(images) / env_id / f"run{r}_seed{seed}.png" if images else None
+            ep = run_episode(env, log, agent, seed, max_steps, img)
+            ep.update(run=r, episode=i)
+            out["episodes"].append(ep)
+            if on_episode is not None:
+                on_episode(ep)
+            progress.set_postfix(success_once=np.mean([e["success_once"] for e in out["episodes"]]))
+        progress.close()
+        if bar:
+            tqdm.write(f"{env_id} run {r}: " + "  ".join(f"{k}: {v:.4f}"
+                                                       for k, v in _summarise(out["episodes"]).items()))
     except KeyboardInterrupt:
-        interrupted = True
-        print(f"\ninterrupted: writing the {len(out['episodes'])} episodes done", file=sys.stderr)
+        out["interrupted"] = True
     finally:
         if video:
             wrapped.close()
         else:
             env.close()
-    return summarised(out, interrupted)
+    return out
+
+
+def task_result(args: Args, env_id: str, record: dict, demos, units: list[dict]) -> dict:
+    """One task's result (JSON layout) from its runs' units so far; unfinished where a run is missing or cut short."""
+    units = sorted(units, key=lambda u: u["run"])
+    out = dict(env_id=env_id, **record, num_episodes=args.num_episodes, runs=args.runs, seed=args.seed,
+               policy_seed=args.policy_seed, camera_size=args.camera_size, demos=demos,
+               episodes=[e for u in units for e in u["episodes"]],
+               warnings=[w for u in units for w in u["warnings"]])
+    unfinished = len(units) < args.runs or any(u["interrupted"] for u in units)
+    return summarised(out, unfinished)
+
+
+def errored_unit(args: Args, r: int, reason: str) -> dict:
+    """Run r recorded as failed episodes with the reason, where it could not be run (never dropped, never a success)."""
+    eps = [dict(seed=args.seed + i, success_once=False, success_at_end=False, episode_len=0, wall_s=0.0,
+                failed_stage=None, error=reason, run=r, episode=i) for i in range(args.num_episodes)]
+    return dict(run=r, episodes=eps, warnings=[], interrupted=False)
+
+
+_ticks = None  # a worker's queue of finished episodes (run_in_processes)
+
+
+def _worker_start(policy: str, ticks) -> None:
+    """A worker process: Ctrl-C kept as in the main process, the policy's module loaded (a file of another project's
+    policy too, so its options unpickle), and the queue it reports finished episodes to."""
+    from ms_imagine.policies import policy_class
+    from ms_imagine.usage import catch_interrupts
+
+    global _ticks
+    catch_interrupts()
+    policy_class(policy)
+    _ticks = ticks
+
+
+def _run_in_worker(args: Args, env_id: str, options, r: int) -> dict:
+    from ms_imagine.policies import policy_class
+
+    policy = policy_class(args.policy).create(options, env_id, args.policy_seed + r)
+    return run_unit(args, env_id, policy, r, on_episode=lambda ep: _ticks.put(1), bar=False)
+
+
+def run_in_processes(args: Args, resolved: dict, todo: list, finished: dict, written) -> bool:
+    """The runs ``todo`` [(env id, run)] in --num-procs worker processes; each finished run goes into ``finished``
+    and the JSON (``written``). Where a worker dies (killed, out of memory) the pool cannot say whose run it was, so
+    each run it had not finished is tried once more in a worker of its own; a run that kills that one too is recorded
+    as errored episodes. Returns whether Ctrl-C stopped it (the workers keep the episodes they finished)."""
+    import multiprocessing
+    import queue
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    from tqdm import tqdm
+
+    ctx = multiprocessing.get_context("spawn")  # (no forked copies of a simulator or of torch's threads)
+    ticks = ctx.Manager().Queue()
+    bar = tqdm(total=len(todo) * args.num_episodes, desc=f"{len(todo)} runs in {args.num_procs} processes",
+               dynamic_ncols=True, disable=args.quiet)
+
+    def pool(workers: int):
+        return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_start, initargs=(args.policy, ticks))
+
+    def drain():
+        while True:
+            try:
+                bar.update(ticks.get_nowait())
+            except queue.Empty:
+                return
+
+    def collect(futures: dict, on_death) -> bool:
+        """Wait for ``futures`` {future: (env id, run)}; True where Ctrl-C came."""
+        try:
+            while futures:
+                ready, _ = wait(futures, timeout=0.5, return_when=FIRST_COMPLETED)
+                drain()
+                for f in ready:
+                    unit = futures.pop(f)
+                    try:
+                        finished[unit] = f.result()
+                    except BrokenProcessPool as e:
+                        on_death(unit, e)
+                        continue
+                    written()
+                    if finished[unit]["interrupted"]:
+                        return True
+        except KeyboardInterrupt:  # the workers had it too: they return the episodes they finished
+            for f, unit in futures.items():
+                try:
+                    finished[unit] = f.result(timeout=120)
+                except Exception:  # noqa: BLE001 - a worker that went with the Ctrl-C: its run is not done
+                    pass
+            written()
+            return True
+        return False
+
+    def died_again(unit, error) -> None:
+        finished[unit] = errored_unit(args, unit[1], f"its worker died, and again when it ran alone ({error})")
+
+    suspects: list = []
+    with pool(args.num_procs) as shared:
+        interrupted = collect({shared.submit(_run_in_worker, args, e, resolved[e], r): (e, r) for e, r in todo},
+                              lambda unit, e: suspects.append(unit))
+    for i in range(0, len(suspects), args.num_procs):  # each alone: a second death is its own
+        if interrupted:
+            break
+        batch = suspects[i: i + args.num_procs]
+        alone = [pool(1) for _ in batch]
+        try:
+            interrupted = collect({p.submit(_run_in_worker, args, e, resolved[e], r): (e, r)
+                                   for p, (e, r) in zip(alone, batch)}, died_again)
+        finally:
+            for p in alone:
+                p.shutdown()
+        written()
+    drain()
+    bar.close()
+    return interrupted
+
+
+def previous_units(args: Args, records: dict) -> dict:
+    """--resume: the runs the evaluation in --json finished {(env id, run): unit}; a JSON of another evaluation (other
+    tasks, policy, options or protocol) is a UsageError."""
+    import json
+
+    if args.json is None or not Path(args.json).is_file():
+        raise UsageError("--resume continues the evaluation in --json FILE; give the FILE it wrote")
+    try:
+        data = json.loads(Path(args.json).read_text())
+        tasks = data["tasks"] if "tasks" in data else [data]
+        by_task = {t["env_id"]: t for t in tasks}
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise UsageError(f"--resume: {args.json} is not an evaluation JSON ({e})") from None
+    other = sorted(set(by_task) - set(records))
+    if other:
+        raise UsageError(f"--resume: {args.json} evaluates {', '.join(other)} too; give the same -e")
+    same = dict(num_episodes=args.num_episodes, runs=args.runs, seed=args.seed, policy_seed=args.policy_seed,
+                camera_size=args.camera_size)
+    units = {}
+    for env_id, t in by_task.items():
+        expected = {**same, "policy_label": records[env_id]["policy_label"],
+                    "policy_options": records[env_id]["policy_options"]}
+        for key, value in expected.items():
+            if t.get(key) != value:
+                raise UsageError(f"--resume: {args.json} has {key} {t.get(key)!r} for {env_id}; this evaluation "
+                                 f"{value!r}")
+        for r in range(args.runs):
+            eps = [ep for ep in t["episodes"] if ep.get("run") == r]
+            if len(eps) == args.num_episodes:
+                units[env_id, r] = dict(run=r, episodes=eps, warnings=t.get("warnings", []) if r == 0 else [],
+                                        interrupted=False)
+    return units
 
 
 def summarised(out: dict, interrupted: bool) -> dict:
@@ -350,7 +505,7 @@ def main(args: Args) -> int:
 
     for flag, value in (("--num-episodes", args.num_episodes), ("--runs", args.runs),
                         ("--camera-size", args.camera_size), ("--video-size", args.video_size),
-                        ("--video-every", args.video_every)):
+                        ("--video-every", args.video_every), ("--num-procs", args.num_procs)):
         at_least(flag, value, 1)
     seed_range("--seed", args.seed, count=args.num_episodes)
     seed_range("--policy-seed", args.policy_seed, count=args.runs)
@@ -360,7 +515,9 @@ def main(args: Args) -> int:
     env_ids = resolve_env_ids(args.env_id)
     resolved = {e: cls.resolve(args.options, e) for e in env_ids}  # each task's own defaults, checked
     inputs = list(dict.fromkeys(p for o in resolved.values() for p in cls.files(o)))
-    replaced = args.json is not None and Path(args.json).is_file()
+    replaced = args.json is not None and Path(args.json).is_file() and not args.resume
+    if args.resume and args.json is None:
+        raise UsageError("--resume continues the evaluation in --json FILE; give the FILE it wrote")
     if args.json is not None:
         output_file("--json", args.json, inputs=inputs)
     for flag, folder in (("--video-dir", args.video_dir), ("--image-dir", args.image_dir)):
@@ -369,33 +526,62 @@ def main(args: Args) -> int:
                 raise UsageError(f"{flag} {folder} is the --json file; give a folder of its own")
             output_dir(flag, folder)
     digests = {p: sha256(p) for p in inputs if p.is_file()}
-    records, policies = {}, {}
+    records, first = {}, {}
     for e, options in resolved.items():
         records[e] = policy_record(cls, args.policy, options, digests)
         given = records[e]["policy_options"]
         print(f"{e}: --policy {args.policy} ({records[e]['policy_label']})"
               + (": " + ", ".join(f"{k}={v}" for k, v in given.items()) if given else ""))
-        policies[e] = [cls.create(options, e, args.policy_seed + r) for r in range(args.runs)]  # (before any work)
-        if isinstance(policies[e][0], KeyframePolicy):
-            missing = [k for k in ("pick", "place") if k not in policies[e][0].kinds]
+        first[e] = cls.create(options, e, args.policy_seed)  # run 0's: every task's is checked before any work
+        if isinstance(first[e], KeyframePolicy):
+            missing = [k for k in ("pick", "place") if k not in first[e].kinds]
             if missing:
                 raise UsageError(f"--policy {args.policy}: it has no {' or '.join(missing)} model for {e}")
-    results = []
+    done = previous_units(args, records) if args.resume else {}
+    todo = [(e, r) for e in env_ids for r in range(args.runs) if (e, r) not in done]
+    if args.resume:
+        print(f"--resume: {len(done)} of {len(done) + len(todo)} runs were done; running {len(todo)}")
+    finished = dict(done)  # (env id, run) -> unit
+    demos = {e: p.demo_count(e) for e, p in first.items()}
+
+    def task_results() -> list[dict]:
+        return [task_result(args, e, records[e], demos[e], [u for (t, _), u in finished.items() if t == e])
+                for e in env_ids if any(t == e for t, _ in finished)]
 
     def layout(tasks: list[dict]) -> dict:
         return tasks[0] if len(env_ids) == 1 else dict(policy=args.policy, tasks=tasks)
 
-    def written(partial: dict) -> None:  # the JSON as episodes finish: a crash keeps what was done
-        write_json(args.json, layout(results + [partial]))
+    def written() -> None:  # the JSON as the work finishes: a crash keeps what was done
+        if args.json:
+            write_json(args.json, layout(task_results()))
 
-    for env_id in env_ids:
-        res = evaluate_task(args, env_id, records[env_id], policies.pop(env_id), written if args.json else None)
-        results.append(res)
+    interrupted = False
+    if args.num_procs == 1:
+        for e, r in todo:
+            policy = first[e] if r == 0 else cls.create(resolved[e], e, args.policy_seed + r)
+            partial = dict(run=r, episodes=[], warnings=[], interrupted=True)
+
+            def keep(ep, partial=partial, key=(e, r)):
+                partial["episodes"].append(ep)
+                finished[key] = partial
+                written()
+
+            unit = run_unit(args, e, policy, r, keep)
+            finished[e, r] = unit
+            written()
+            if unit["interrupted"]:
+                interrupted = True
+                break
+    else:
+        interrupted = run_in_processes(args, resolved, todo, finished, written)
+    if interrupted:
+        print(f"\ninterrupted: writing the {sum(len(u['episodes']) for u in finished.values())} episodes done",
+              file=sys.stderr)
+    results = task_results()
+    for res in results:
         stages = "".join(f"  {k}: {v:.4f}" for k, v in res.get("stages", {}).items())  # multi-stage tasks
-        print(f"{env_id}: success_once: {res['success_once']:.4f} +- {res['std_err']:.4f}  "
+        print(f"{res['env_id']}: success_once: {res['success_once']:.4f} +- {res['std_err']:.4f}  "
               f"success_at_end: {res['success_at_end']:.4f}  episode_len: {res['episode_len']:.1f}{stages}")
-        if res["interrupted"]:
-            break
     if len(results) > 1:
         print_table(results, cls.paper_row)
     if args.json:
@@ -416,7 +602,7 @@ def main(args: Args) -> int:
             found = len(list((Path(root) / env_id).glob(pattern)))
             if found:
                 print(f"{label}: {Path(root) / env_id}/ ({found} {pattern[2:]})")
-    return INTERRUPTED if any(r["interrupted"] for r in results) else 0
+    return INTERRUPTED if interrupted else 0
 
 
 if __name__ == "__main__":

@@ -52,12 +52,22 @@ class SparseVideoRecorder(RecordEpisode):
         super().__init__(env, output_dir, save_trajectory=False, save_video=True, info_on_video=False,
                          video_fps=max(1, round(video_fps / every)), **kwargs)
         self.every = every
+        self._name = self._next_name = None
+
+    def name_next_episode(self, name: str) -> None:
+        """The file name (without .mp4) of the episode the next reset starts (default: ManiSkill's counter)."""
+        self._next_name = name
+
+    def reset(self, *args, **kwargs):
+        out = super().reset(*args, **kwargs)  # (this flushes the episode before, under its own name)
+        self._name, self._next_name = self._next_name, None
+        return out
 
     def capture_image(self, infos=None):
         if len(self.render_images) % self.every == 0:
             return super().capture_image(infos)
         return self.render_images[-1]  # placeholder: dropped in flush_video
 
-    def flush_video(self, *args, **kwargs):
+    def flush_video(self, name=None, *args, **kwargs):
         self.render_images = self.render_images[:: self.every]
-        return super().flush_video(*args, **kwargs)
+        return super().flush_video(name if name is not None else self._name, *args, **kwargs)
