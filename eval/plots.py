@@ -80,7 +80,7 @@ def success_bar_chart(evaluations: list, path: Path) -> Path:
     series = [(f"{e.name}: {e.policy}" + ("" if e.demos is None else f", {e.demos} demos"), bars(e))
               for e in evaluations]
     series.append(("paper, Imagination Policy (10 demos)", [(paper_success(x, "imagine", 10) or 0.0, 0.0) for x in envs]))
-    if any(e.policy == "expert" for e in evaluations):
+    if any(e.oracle for e in evaluations):
         series.append(("paper, key-frame expert", [(paper_success(x, "expert") or 0.0, 0.0) for x in envs]))
     x = np.arange(len(envs))
     width = 0.8 / len(series)

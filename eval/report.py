@@ -59,8 +59,9 @@ class Args:
     seed in these results (a JSON or a folder of them) in its success, failed stage or key-frame steps"""
 
 
-# the labels eval records (each policy's label of its options: "+" eval --refine, then --refine-average and
-# --grasp-settle where they were on); another label sorts after these and shows as it is
+# the row order of the labels eval records (each policy's label of its options: "+" eval --refine, then
+# --refine-average and --grasp-settle where they were on; another label sorts after these), and the titles of older
+# JSONs, which record none
 POLICY_ORDER = ("imagine", "imagine+demos", "imagine+demos+average+settle", "imagine+icp", "pose", "match", "expert")
 POLICY_NAMES = {"imagine": "Imagination Policy (ms-imagine)",
                 "imagine+demos": "Imagination Policy, refined by the demos (ms-imagine)",
@@ -82,14 +83,20 @@ class Evaluation:
         return next((t for t in self.tasks if t["env_id"] == env_id), None)
 
     @property
+    def oracle(self) -> bool:
+        """An evaluation of the key-frame expert (compared with the paper's expert row: the tables' oracle)."""
+        return any(_paper_row(t, self.policy) == "expert" for t in self.tasks)
+
+    @property
     def label(self) -> str:
-        """The policy's name; for an evaluation of other test seeds than the protocol's (10000+), those seeds too (the
-        expert's evaluations are its seeds-0+ success rates)."""
+        """The policy's title, as eval recorded it; for an evaluation of other test seeds than the protocol's
+        (10000+), those seeds too (the expert's evaluations are its seeds-0+ success rates)."""
         from ms_imagine.eval.run import TEST_SEED
 
-        name = POLICY_NAMES.get(self.policy, self.policy)
+        titles = {t["policy_title"] for t in self.tasks if t.get("policy_title")}
+        name = titles.pop() if len(titles) == 1 else POLICY_NAMES.get(self.policy, self.policy)
         seeds = sorted({t.get("seed", TEST_SEED) for t in self.tasks})
-        if self.policy == "expert" or seeds == [TEST_SEED]:
+        if self.oracle or seeds == [TEST_SEED]:
             return name
         return f"{name}, seeds {' / '.join(f'{s}+' for s in seeds)}"
 
@@ -111,6 +118,16 @@ def _kind(data) -> Optional[str]:
     if "protocol" in data and "pick" in data and "rot_err_deg" in (data.get("pick") or {}):
         return "pick-part"
     return None
+
+
+def _paper_row(t: dict, label: str) -> str:
+    """The paper's row a task's result is compared with: as eval recorded it (none recorded: the paper's method),
+    or for an older JSON by its policy's label."""
+    from ms_imagine.eval.paper import paper_row
+
+    if "paper_row" in t:
+        return t["paper_row"] or "imagine"
+    return paper_row(label.split("+")[0])
 
 
 def _older_label(t: dict, data: dict) -> str:
@@ -159,7 +176,7 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
                 continue
             for t in (data["tasks"] if "tasks" in data else [data]):
                 policy = t.get("policy_label") or _older_label(t, data)
-                demos = None if policy == "expert" else (t.get("demos") or default_demos)
+                demos = None if _paper_row(t, policy) == "expert" else (t.get("demos") or default_demos)
                 key = (name, policy, demos)
                 groups.setdefault(key, Evaluation(name, policy, demos)).tasks.append(t)
     evals = list(groups.values())
@@ -200,10 +217,7 @@ def markdown_table(data: dict, demos: int = 10) -> str:
 
     tasks = data["tasks"] if "tasks" in data else [data]
     policy = data.get("policy") or tasks[0].get("policy")
-    if tasks and "paper_row" in tasks[0]:  # what eval recorded; a policy that names none: the paper's method
-        paper_row = tasks[0]["paper_row"] or "imagine"
-    else:  # an older JSON
-        paper_row = row_of(policy)
+    paper_row = _paper_row(tasks[0], policy) if tasks else row_of(policy)
     paper_col = "paper, expert" if paper_row == "expert" else f"paper, {paper_row} ({demos} demos)"
     lines = [f"| task | successes | success_once | success_at_end | episode_len | wall s / episode | failures | "
              f"{paper_col} |", "|---|---|---|---|---|---|---|---|"]
@@ -261,7 +275,7 @@ def _group_table(evals: list[Evaluation], group: str, headers: list[str], cells)
     demos, then ``cells(evaluation, task)`` under ``headers``; None where no evaluation covers the group."""
     from ms_imagine.eval.paper import short_name, task_group
 
-    rows = [(e, t) for e in evals if e.policy != "expert" for t in e.tasks if task_group(t["env_id"]) == group]
+    rows = [(e, t) for e in evals if not e.oracle for t in e.tasks if task_group(t["env_id"]) == group]
     if not rows:
         return None
     head = ["task", "model", "demos", *headers]
@@ -272,7 +286,7 @@ def _group_table(evals: list[Evaluation], group: str, headers: list[str], cells)
 
 
 def _oracle(evals: list[Evaluation], env_id: str) -> str:
-    t = next((e.task(env_id) for e in evals if e.policy == "expert" and e.task(env_id)), None)
+    t = next((e.task(env_id) for e in evals if e.oracle and e.task(env_id)), None)
     return "-" if t is None else _pct(t["success_once"], t["std_err"])
 
 

@@ -461,7 +461,8 @@ def policy_record(cls, spec: str, options, digests: dict[Path, str]) -> dict:
 
     from ms_imagine.policies.base import options_record
 
-    return dict(policy=spec, policy_label=cls.label(options), policy_options=options_record(options),
+    return dict(policy=spec, policy_label=cls.label(options), policy_title=cls.title(options),
+                policy_options=options_record(options),
                 paper_row=cls.paper_row, ms_imagine_version=version("ms-imagine"),
                 files={str(p): digests[p] for p in cls.files(options) if p in digests})
 

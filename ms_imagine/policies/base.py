@@ -104,6 +104,11 @@ class EvalPolicy(ABC):
         return cls.name or cls.__name__
 
     @classmethod
+    def title(cls, options) -> str:
+        """What the report's tables call the policy with these options (default: its label)."""
+        return cls.label(options)
+
+    @classmethod
     def create(cls, options, env_id: str, seed: int) -> "EvalPolicy":
         """The policy for one task and one run (``seed``: the run's policy seed)."""
         return cls()

@@ -14,6 +14,10 @@ class ExpertPolicy(EpisodePolicy):
     name = "expert"
     paper_row = "expert"
 
+    @classmethod
+    def title(cls, options) -> str:
+        return "key-frame expert (ms-imagine)"
+
     def run_episode(self, env) -> EpisodeResult:
         from ms_imagine.execution.runner import expert_episode
 

@@ -176,6 +176,14 @@ class ImaginePolicy(ModelPolicy):
         return "+".join(parts)
 
     @classmethod
+    def title(cls, options: ImagineOptions) -> str:
+        how = {"none": "", "icp": ", ICP-refined", "demos": ", refined by the demos"}[options.refine]
+        more = [name for name, on in (("averaged", options.refine_average), ("settled", options.grasp_settle),
+                                      ("re-observed", options.reobserve)) if on]
+        extra = (", " + " and ".join(more)) if more else ""
+        return f"Imagination Policy{how}{extra} (ms-imagine)"
+
+    @classmethod
     def create(cls, options: ImagineOptions, env_id: str, seed: int) -> "ImaginePolicy":
         from .loading import demo_policy, load_policy
 

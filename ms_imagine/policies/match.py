@@ -66,6 +66,10 @@ class MatchPolicyRun(KeyframePolicy):
         return "match+settle" if options.grasp_settle else "match"
 
     @classmethod
+    def title(cls, options: MatchOptions) -> str:
+        return "match policy" + (", settled" if options.grasp_settle else "") + " (ms-imagine)"
+
+    @classmethod
     def create(cls, options: MatchOptions, env_id: str, seed: int) -> "MatchPolicyRun":
         from .loading import demo_policy
 

@@ -54,6 +54,10 @@ class PosePolicy(ModelPolicy):
         return "pose+reobserve" if options.reobserve else "pose"
 
     @classmethod
+    def title(cls, options: PoseOptions) -> str:
+        return "direct relative pose" + (", re-observed" if options.reobserve else "") + " (ms-imagine)"
+
+    @classmethod
     def create(cls, options: PoseOptions, env_id: str, seed: int) -> "PosePolicy":
         from .loading import load_policy
 
