@@ -93,6 +93,14 @@ class ModelPolicy(KeyframePolicy):
         self.grasp_settle = getattr(options, "grasp_settle", False)
         self.kinds = model.kinds
 
+    @classmethod
+    def resolve_models(cls, options, env_id: str) -> tuple[str, Optional[int]]:
+        """(the model folder, the Euler steps) these options give for ``env_id``, the counts checked."""
+        at_least("--candidates", options.candidates, 1)
+        at_least("--flow-steps", options.flow_steps, 1)
+        folder = model_folder(options.checkpoint, env_id, cls.name)
+        return folder, options.flow_steps if options.flow_steps is not None else flow_steps_of(folder)
+
     def predict_pick(self, P_b, instruction: str) -> Keyframe:
         return self.model.predict_pick(P_b, instruction, candidates=self.options.candidates)
 
@@ -135,9 +143,7 @@ class ImaginePolicy(ModelPolicy):
     def resolve(cls, options: ImagineOptions, env_id: str) -> ImagineOptions:
         from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy
 
-        at_least("--candidates", options.candidates, 1)
-        at_least("--flow-steps", options.flow_steps, 1)
-        folder = model_folder(options.checkpoint, env_id, "imagine")
+        folder, steps = cls.resolve_models(options, env_id)
         beside = Path(folder) / SHIPPED_DEMOS
         refine = options.refine
         if refine == "auto":
@@ -160,7 +166,6 @@ class ImaginePolicy(ModelPolicy):
         if options.grasp_settle and options.reobserve:
             raise UsageError("--grasp-settle is for a place planned from the first observation; --reobserve sees the "
                              "object as held")
-        steps = options.flow_steps if options.flow_steps is not None else flow_steps_of(folder)
         return dataclasses.replace(options, checkpoint=folder, refine=refine, demos=demos, flow_steps=steps)
 
     @classmethod

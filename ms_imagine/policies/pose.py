@@ -9,9 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from ms_imagine.usage import at_least
-
-from .imagine import ModelPolicy, flow_steps_of, model_files, model_folder
+from .imagine import ModelPolicy, model_files
 
 __all__ = ["PoseOptions", "PosePolicy"]
 
@@ -39,10 +37,7 @@ class PosePolicy(ModelPolicy):
 
     @classmethod
     def resolve(cls, options: PoseOptions, env_id: str) -> PoseOptions:
-        at_least("--candidates", options.candidates, 1)
-        at_least("--flow-steps", options.flow_steps, 1)
-        folder = model_folder(options.checkpoint, env_id, "pose")
-        steps = options.flow_steps if options.flow_steps is not None else flow_steps_of(folder)
+        folder, steps = cls.resolve_models(options, env_id)
         return dataclasses.replace(options, checkpoint=folder, flow_steps=steps)
 
     @classmethod
