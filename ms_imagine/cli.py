@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demos generate": ("ms_imagine.demos.generate", "record motion-planned expert demos (ManiSkill .h5 + .json)"),
     "demos convert": ("ms_imagine.demos.convert", "turn demo trajectories into a training set (one sample per key-frame)"),
     "train": ("ms_imagine.policy.train", "train a pick or a place model on a training set"),
-    "eval": ("ms_imagine.eval.run", "evaluate a policy (imagine, match or expert) on held-out episodes"),
+    "eval": ("ms_imagine.eval.run", "evaluate a policy (imagine, pose, match, expert or your own) on held-out episodes"),
     "eval-poses": ("ms_imagine.eval.poses", "the fast proxy: predicted key-frame poses against held-out demos"),
     "eval-pickpart": ("ms_imagine.eval.pickpart", "the paper's pick-part ablation: rotation and translation errors"),
     "report": ("ms_imagine.eval.report", "evaluation JSONs -> markdown tables beside the paper's figures"),
