@@ -158,9 +158,9 @@ def test_a_preplace_candidate_is_followed_by_the_place_candidate_that_continues_
                 raise StageFailed("preplace")
             self.ran = (pre, pl)
 
-    ex = Executor()
-    _place_first_reachable(ex, Choices([pre_a, pre_b]), Choices([place_a, place_b]))
-    assert ex.ran == (pre_b, place_b)
+    ex, chosen = Executor(), {}
+    _place_first_reachable(ex, Choices([pre_a, pre_b]), Choices([place_a, place_b]), chosen)
+    assert ex.ran == (pre_b, place_b) and chosen == {"preplace": 1}  # the second preplace candidate was planned
     # the place candidates' order, not the preplace's index, decides: the continuing place is found where it is
     ex = Executor()
     _place_first_reachable(ex, Choices([pre_a, pre_b]), Choices([place_b, place_a]))

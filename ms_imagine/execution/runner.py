@@ -64,11 +64,12 @@ def _as_choices(x) -> Choices:
     return x if isinstance(x, Choices) else Choices([x])
 
 
-def _pick_first_reachable(ex: KeyframeExecutor, pick, chosen: dict, key: str) -> None:
+def _pick_first_reachable(ex: KeyframeExecutor, pick, chosen: Optional[dict] = None, key: str = "pick") -> None:
     """ex.pick with each candidate (and its twin, with cfg.grasp_twins) in turn while its pre-pick or pick cannot be
     planned: nothing is grasped then. Raises the last StageFailed when none can be. chosen[key]: the index of the
     pose executed among those tried (each candidate, then its twin), None while none could be planned."""
     choices = _as_choices(pick)
+    chosen = {} if chosen is None else chosen
     chosen[key], tried = None, 0
     while True:
         pose = to_sapien(choices())
@@ -101,11 +102,13 @@ def _follow_preplace(place: Choices, preplace: sapien.Pose) -> None:
     place.index = min(range(len(poses)), key=lambda i: gap(poses[i]))
 
 
-def _place_first_reachable(ex: KeyframeExecutor, preplace, place, chosen: dict, key: str) -> None:
+def _place_first_reachable(ex: KeyframeExecutor, preplace, place, chosen: Optional[dict] = None,
+                           key: str = "preplace") -> None:
     """ex.place, trying the next preplace candidate while the preplace pose cannot be planned, each with the place
     candidate that continues it (_follow_preplace). chosen[key]: the index of the preplace candidate planned, None
     while none could be."""
     choices = preplace if isinstance(preplace, Choices) else None
+    chosen = {} if chosen is None else chosen
     chosen[key] = None
     while True:
         try:
