@@ -592,10 +592,10 @@ def main(args: Args) -> int:
             from ms_imagine.eval.plots import success_bar_chart
             from ms_imagine.eval.report import Evaluation
 
-            demos = {r.get("demos") for r in results}
+            counts = {r.get("demos") for r in results}
             labels = {r["policy_label"] for r in results}
             evaluation = Evaluation(Path(args.json).stem, labels.pop() if len(labels) == 1 else args.policy,
-                                    demos.pop() if len(demos) == 1 else None, results)
+                                    counts.pop() if len(counts) == 1 else None, results)
             png = success_bar_chart([evaluation], Path(args.json).with_suffix(".png"))
             print(f"wrote {png}")
     for label, root, pattern in (("videos", args.video_dir, "*.mp4"), ("imagination pictures", image_root(args), "*.png")):
