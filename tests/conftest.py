@@ -24,3 +24,35 @@ def phone_training_set(phone_demos, tmp_path_factory):
     out = tmp_path_factory.mktemp("train") / "phone.h5"
     C.convert([str(phone_demos[0])], str(out), camera_size=CAMERA_SIZE, quiet=True)
     return out
+
+
+def interrupt_when(argv: list, phrase: str, timeout: float = 300) -> tuple[int, str]:
+    """Run the command ``argv``, send it Ctrl-C (SIGINT) once ``phrase`` appears on its stderr (a progress bar), and
+    return (its exit status, its stderr)."""
+    import signal
+    import subprocess
+    import threading
+
+    proc = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    err: list[str] = []
+    seen = threading.Event()
+
+    def read():
+        for ch in iter(lambda: proc.stderr.read(1), ""):
+            err.append(ch)
+            if phrase in "".join(err[-len(phrase) - 40:]):
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert seen.wait(timeout=timeout), f"no {phrase!r} in {timeout} s: " + "".join(err)[-2000:]
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=10)
+    return proc.returncode, "".join(err)

@@ -4,11 +4,8 @@ killed mid-episode has its run tried again, and a run that kills its worker twic
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -70,29 +67,11 @@ def test_parallel_equals_serial(serial, tmp_path):
 
 
 def test_resume_after_ctrl_c_ends_with_the_uninterrupted_json(serial, tmp_path):
-    path = tmp_path / "resumed.json"
-    proc = subprocess.Popen([CLI, *EXPERT, "--json", str(path)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    err: list[str] = []
-    in_run_one = threading.Event()
+    from tests.conftest import interrupt_when
 
-    def read():  # interrupt once run 0 is done and run 1 has begun
-        for ch in iter(lambda: proc.stderr.read(1), ""):
-            err.append(ch)
-            if "run 1" in "".join(err[-40:]):
-                in_run_one.set()
-
-    threading.Thread(target=read, daemon=True).start()
-    try:
-        assert in_run_one.wait(timeout=300), "".join(err)[-2000:]
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, "".join(err)[-2000:]
+    path = tmp_path / "resumed.json"  # interrupt once run 0 is done and run 1 has begun
+    status, err = interrupt_when([CLI, *EXPERT, "--json", path], "run 1")
+    assert status == 130, err[-2000:]
     cut = json.loads(path.read_text())
     assert cut["interrupted"] and len([e for e in cut["episodes"] if e["run"] == 0]) == 2
     other = _run(*EXPERT[:-2], "--runs", "3", "--resume", "--json", path)  # another protocol: refused

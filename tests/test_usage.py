@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -151,30 +150,12 @@ def test_generate_keeps_the_demos_finished_before_ctrl_c_and_never_overwrites_si
 
 
 def test_interrupted_eval_keeps_its_episodes_and_exits_130(tmp_path):
-    js = tmp_path / "r.json"
-    proc = subprocess.Popen([CLI, "eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "-n", "20", "--json", str(js)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
-    err: list[str] = []
-    first_done = threading.Event()
+    from tests.conftest import interrupt_when
 
-    def read_progress():  # the progress bar (stderr) counts finished episodes: interrupt after the first
-        for ch in iter(lambda: proc.stderr.read(1), ""):
-            err.append(ch)
-            if "| 1/20" in "".join(err[-40:]):
-                first_done.set()
-
-    reader = threading.Thread(target=read_progress, daemon=True)
-    reader.start()
-    try:
-        assert first_done.wait(timeout=240), "no episode finished in 240 s: " + "".join(err)[-2000:]
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    reader.join(timeout=10)
-    assert proc.returncode == 130, "".join(err)[-2000:]
+    js = tmp_path / "r.json"  # the progress bar counts finished episodes: interrupt after the first
+    status, err = interrupt_when([CLI, "eval", "-e", "PhoneOnBase-v1", "--policy", "expert", "-n", "20", "--json", js],
+                                 "| 1/20", timeout=240)
+    assert status == 130, err[-2000:]
     data = json.loads(js.read_text())
     assert data["interrupted"] and 1 <= len(data["episodes"]) < 20
 
