@@ -14,9 +14,11 @@ with the package version and the sha256 of every file the policy read.
 Protocol (ManiSkill's fair evaluation): the env is reconfigured every episode (reconfiguration_freq=1),
 terminations are ignored, and each episode runs the agent's whole key-frame sequence. `success_once` (success at
 any step) is the main metric, with `success_at_end` and `episode_len` beside it. Episode i uses env seed S + i;
-run r builds the policy with seed `policy_seed + r` (for each task afresh, so a task's episodes do not depend on the
-tasks run before it). Test seeds start at 10000 by default, disjoint from demo seeds (0 up). A planning failure or an
-exception fails that episode and is counted; Ctrl-C stops and still writes the JSON for the episodes done.
+run r builds the policy with seed `policy_seed + r` and resets it before each episode with a seed of that and the env
+seed alone, so an episode does not depend on the episodes or tasks run before it, nor on the process or machine that
+runs it (`--num-procs`, `--ray`, `--resume`: ms_imagine.eval.episodes). Test seeds start at 10000 by default,
+disjoint from demo seeds (0 up). A planning failure or an exception fails that episode and is counted; the JSON is
+rewritten (atomically) as each episode finishes, and Ctrl-C stops with the episodes done kept.
 """
 
 from __future__ import annotations
@@ -24,8 +26,6 @@ from __future__ import annotations
 import hashlib
 import math
 import sys
-import time
-import traceback
 import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -35,10 +35,10 @@ import numpy as np
 import tyro
 
 from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, choice, output_dir, output_file,
-                              raise_if_interrupted, seed_range, write_json)
+                              seed_range, write_json)
 
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; evaluation seeds start here
-FINAL_HOLD_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
+POLICY_RESET = "episode"  # the JSON's name of how policies are seeded: reset with each episode's seed (episodes.py)
 DEFAULT_POLICY = "imagine"
 
 O = TypeVar("O")
@@ -63,7 +63,8 @@ class Args(Generic[O]):
     runs: int = 1
     """evaluation runs, each with its own policy seed"""
     policy_seed: int = 0
-    """run r builds the policy with seed policy_seed + r (the flow's noise and point draws)"""
+    """run r builds the policy with seed policy_seed + r, and resets it before each episode with a seed of that run
+    seed and the episode's env seed alone (the flow's noise and point draws)"""
     camera_size: int = 128
     """camera resolution"""
     json: Optional[str] = None
@@ -78,11 +79,15 @@ class Args(Generic[O]):
     """write per-episode imagination PNGs here (default: next to the videos or the JSON)"""
     quiet: bool = False
     """no progress bar"""
-    num_procs: int = 1
-    """worker processes (ManiSkill's name): the runs of every task are dealt to them, each run in one process with
-    its own simulator and policy, so the JSON is the serial one's; a worker that dies has its run tried once more"""
+    num_procs: Optional[int] = None
+    """worker processes (ManiSkill's name; default 1, this process), each with its own simulator and policies: every
+    task's episodes are dealt to them (the runs of one seed together), and the JSON is the serial one's; a worker
+    that dies has its episodes tried once more. With --ray: the Ray tasks run at once (default: the cluster's CPUs)"""
+    ray: Optional[str] = None
+    """run the episodes as Ray tasks on the cluster at this address (what ray.init accepts: auto, HOST:PORT,
+    ray://HOST:PORT); needs the ray extra, and ms-imagine installed on every node"""
     resume: bool = False
-    """continue the evaluation of --json: the runs it finished are kept, the others run (again, whole)"""
+    """continue the evaluation of --json: the episodes it finished are kept, only the others run"""
 
 
 def _given_policy(argv: list[str]) -> str:
@@ -150,251 +155,24 @@ def make_args(policy: str = DEFAULT_POLICY, **kw) -> Args:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def make_env(env_id: str, camera_size: int, video_size: Optional[int] = None):
-    """The evaluation env (no observation rendering: agents render at decision points); video_size: also a render
-    camera of that resolution for videos."""
-    import gymnasium as gym
-
-    import ms_imagine  # noqa: F401
-
-    video = dict(render_mode="rgb_array", human_render_camera_configs=dict(width=video_size, height=video_size))
-    return gym.make(env_id, obs_mode="none", control_mode="pd_joint_pos", reconfiguration_freq=1,
-                    camera_size=camera_size, **(video if video_size else {}))
-
-
-def image_root(args: Args) -> Optional[str]:
-    """Where the imagination pictures go: --image-dir, else beside the videos or the JSON."""
-    return args.image_dir or args.video_dir or (str(Path(args.json).parent) if args.json else None)
-
-
 def std_err(values: list[float]) -> float:
     if len(values) < 2:
         return 0.0
     return float(np.std(values, ddof=1) / math.sqrt(len(values)))
 
 
-def _stage_metrics(info: dict) -> dict:
-    """Per-stage success flags a multi-stage task reports (keys ending in _success, besides success; multi-cycle
-    tasks: cycle1_success, cycle2_success, ...), read from evaluate() after the episode."""
-    return {k: bool(np.asarray(v).reshape(-1)[0]) for k, v in info.items() if k.endswith("_success")}
-
-
-def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional[Path]) -> dict:
-    t0 = time.time()
-    log.reset(seed=seed)
-    raise_if_interrupted()  # a Ctrl-C during the reset's scene teardown is swallowed there (usage.catch_interrupts)
-    error, failed_stage, result = None, None, None
-    try:
-        result = agent.run_episode(log)
-        failed_stage = result.exec.failed_stage
-        for _ in range(FINAL_HOLD_STEPS):
-            log.step(_hold_action(env))
-    except Exception as e:  # noqa: BLE001 - one broken episode must not end the evaluation
-        error = f"{type(e).__name__}: {e}"
-        traceback.print_exc(limit=2, file=sys.stderr)
-    succ = log.successes[: max_steps + 1]
-    info = env.unwrapped.evaluate()
-    ep = dict(seed=seed, success_once=bool(any(succ)), success_at_end=bool(succ[-1]) if succ else False,
-              episode_len=min(log.steps, max_steps), wall_s=round(time.time() - t0, 3),
-              failed_stage=failed_stage, error=error, instruction=env.unwrapped.instruction[0],
-              **_stage_metrics({k: v for k, v in info.items()}))
-    if result is not None:  # the step at which each key-frame (of each cycle: "pick_1", ...) was reached
-        ep["keyframe_steps"] = {k: int(v) for k, v in result.exec.keyframe_steps.items()}
-        ep["held_after_pick"] = {k: bool(v) for k, v in result.exec.held_after_pick.items()}
-        ep["pose_chosen"] = dict(result.exec.pose_chosen)  # 0: the policy's first choice was reachable
-        # the ground truth a policy planning from the first observation does not see (ExecResult.grasp_shift)
-        ep["grasp_shift"] = {k: {"mm": round(mm, 3), "deg": round(deg, 3)}
-                             for k, (mm, deg) in result.exec.grasp_shift.items()}
-        ep["preplace_error"] = {k: {"mm": round(mm, 3), "deg": round(deg, 3)}
-                                for k, (mm, deg) in result.exec.preplace_error.items()}
-    imagined = [p for p in result.predictions if hasattr(p, "generated_world")] if result is not None else []
-    if image_path is not None and imagined:  # (a prediction without an imagined cloud has nothing to draw)
-        from ms_imagine.eval.plots import imagination_png
-
-        ep["image"] = str(imagination_png(imagined, image_path, title=f"{env.unwrapped.spec.id} seed {seed}"))
-    return ep
-
-
-def _hold_action(env):
-    """pd_joint_pos action that holds the arm where it is and keeps the gripper as it is."""
-    base = env.unwrapped
-    qpos = base.agent.robot.get_qpos()[0].cpu().numpy()
-    gripper = 1.0 if qpos[-1] > 0.02 else -1.0
-    return np.concatenate([qpos[:7], [gripper]]).astype(np.float32)
-
-
-def run_unit(args: Args, env_id: str, policy, r: int, on_episode=None, bar: bool = True) -> dict:
-    """Run r of one task with its policy (a unit of work: a fresh env, so it runs alike in any process) ->
-    {"run", "episodes", "warnings", "interrupted"}; ``on_episode(episode)`` after each."""
-    from tqdm import tqdm
-
-    from ms_imagine.eval.agents import as_agent
-    from ms_imagine.wrappers import SparseVideoRecorder, StepLog
-
-    video = args.video_dir is not None
-    env = make_env(env_id, args.camera_size, args.video_size if video else None)
-    max_steps = env.unwrapped.spec.max_episode_steps or 10**9
-    wrapped = env
-    if video:
-        wrapped = SparseVideoRecorder(env, str(Path(args.video_dir) / env_id), every=args.video_every,
-                                      save_on_reset=True)
-    log = StepLog(wrapped)
-    images = image_root(args)
-    out = dict(run=r, episodes=[], warnings=[], interrupted=False)
-    agent = as_agent(policy)
-    try:
-        progress = tqdm(range(args.num_episodes), desc=f"{env_id} run {r}", dynamic_ncols=True,
-                        disable=args.quiet or not bar)
-        for i in progress:
-            seed = args.seed + i
-            if r == 0 and i == 0:
-                log.reset(seed=seed)
-                for w in policy.warnings(env):
-                    warnings.warn(w)
-                    out["warnings"].append(w)
-            if video:
-                wrapped.name_next_episode(f"run{r}_seed{seed}")
-            img = Path(images) / env_id / f"run{r}_seed{seed}.png" if images else None
-            ep = run_episode(env, log, agent, seed, max_steps, img)
-            ep.update(run=r, episode=i)
-            out["episodes"].append(ep)
-            if on_episode is not None:
-                on_episode(ep)
-            progress.set_postfix(success_once=np.mean([e["success_once"] for e in out["episodes"]]))
-        progress.close()
-        if bar:
-            tqdm.write(f"{env_id} run {r}: " + "  ".join(f"{k}: {v:.4f}"
-                                                       for k, v in _summarise(out["episodes"]).items()))
-    except KeyboardInterrupt:
-        out["interrupted"] = True
-    finally:
-        if video:
-            wrapped.close()
-        else:
-            env.close()
-    return out
-
-
-def task_result(args: Args, env_id: str, record: dict, demos, units: list[dict]) -> dict:
-    """One task's result (JSON layout) from its runs' units so far; unfinished where a run is missing or cut short."""
-    units = sorted(units, key=lambda u: u["run"])
+def task_result(args: Args, env_id: str, record: dict, demos, episodes: list[dict], warned: list[str]) -> dict:
+    """One task's result (JSON layout) from its episodes so far, by run and seed; unfinished where one is missing."""
+    episodes = sorted(episodes, key=lambda e: (e["run"], e["episode"]))
     out = dict(env_id=env_id, **record, num_episodes=args.num_episodes, runs=args.runs, seed=args.seed,
-               policy_seed=args.policy_seed, camera_size=args.camera_size, demos=demos,
-               episodes=[e for u in units for e in u["episodes"]],
-               warnings=[w for u in units for w in u["warnings"]])
-    unfinished = len(units) < args.runs or any(u["interrupted"] for u in units)
-    return summarised(out, unfinished)
+               policy_seed=args.policy_seed, policy_reset=POLICY_RESET, camera_size=args.camera_size, demos=demos,
+               episodes=episodes, warnings=warned)
+    return summarised(out, len(episodes) < args.num_episodes * args.runs)
 
 
-def errored_unit(args: Args, r: int, reason: str) -> dict:
-    """Run r recorded as failed episodes with the reason, where it could not be run (never dropped, never a success)."""
-    eps = [dict(seed=args.seed + i, success_once=False, success_at_end=False, episode_len=0, wall_s=0.0,
-                failed_stage=None, error=reason, run=r, episode=i) for i in range(args.num_episodes)]
-    return dict(run=r, episodes=eps, warnings=[], interrupted=False)
-
-
-_ticks = None  # a worker's queue of finished episodes (run_in_processes)
-
-
-def _worker_start(policy: str, ticks) -> None:
-    """A worker process: Ctrl-C kept as in the main process, the policy's module loaded (a file of another project's
-    policy too, so its options unpickle), and the queue it reports finished episodes to."""
-    from ms_imagine.policies import policy_class
-    from ms_imagine.usage import catch_interrupts
-
-    global _ticks
-    catch_interrupts()
-    policy_class(policy)
-    _ticks = ticks
-
-
-def _run_in_worker(args: Args, env_id: str, options, r: int) -> dict:
-    from ms_imagine.policies import policy_class
-
-    policy = policy_class(args.policy).create(options, env_id, args.policy_seed + r)
-    return run_unit(args, env_id, policy, r, on_episode=lambda ep: _ticks.put(1), bar=False)
-
-
-def run_in_processes(args: Args, resolved: dict, todo: list, finished: dict, written) -> bool:
-    """The runs ``todo`` [(env id, run)] in --num-procs worker processes; each finished run goes into ``finished``
-    and the JSON (``written``). Where a worker dies (killed, out of memory) the pool cannot say whose run it was, so
-    each run it had not finished is tried once more in a worker of its own; a run that kills that one too is recorded
-    as errored episodes. Returns whether Ctrl-C stopped it (the workers keep the episodes they finished)."""
-    import multiprocessing
-    import queue
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-
-    from tqdm import tqdm
-
-    ctx = multiprocessing.get_context("spawn")  # (no forked copies of a simulator or of torch's threads)
-    ticks = ctx.Manager().Queue()
-    bar = tqdm(total=len(todo) * args.num_episodes, desc=f"{len(todo)} runs in {args.num_procs} processes",
-               dynamic_ncols=True, disable=args.quiet)
-
-    def pool(workers: int):
-        return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_start, initargs=(args.policy, ticks))
-
-    def drain():
-        while True:
-            try:
-                bar.update(ticks.get_nowait())
-            except queue.Empty:
-                return
-
-    def collect(futures: dict, on_death) -> bool:
-        """Wait for ``futures`` {future: (env id, run)}; True where Ctrl-C came."""
-        try:
-            while futures:
-                ready, _ = wait(futures, timeout=0.5, return_when=FIRST_COMPLETED)
-                drain()
-                for f in ready:
-                    unit = futures.pop(f)
-                    try:
-                        finished[unit] = f.result()
-                    except BrokenProcessPool as e:
-                        on_death(unit, e)
-                        continue
-                    written()
-                    if finished[unit]["interrupted"]:
-                        return True
-        except KeyboardInterrupt:  # the workers had it too: they return the episodes they finished
-            for f, unit in futures.items():
-                try:
-                    finished[unit] = f.result(timeout=120)
-                except Exception:  # noqa: BLE001 - a worker that went with the Ctrl-C: its run is not done
-                    pass
-            written()
-            return True
-        return False
-
-    def died_again(unit, error) -> None:
-        finished[unit] = errored_unit(args, unit[1], f"its worker died, and again when it ran alone ({error})")
-
-    suspects: list = []
-    with pool(args.num_procs) as shared:
-        interrupted = collect({shared.submit(_run_in_worker, args, e, resolved[e], r): (e, r) for e, r in todo},
-                              lambda unit, e: suspects.append(unit))
-    for i in range(0, len(suspects), args.num_procs):  # each alone: a second death is its own
-        if interrupted:
-            break
-        batch = suspects[i: i + args.num_procs]
-        alone = [pool(1) for _ in batch]
-        try:
-            interrupted = collect({p.submit(_run_in_worker, args, e, resolved[e], r): (e, r)
-                                   for p, (e, r) in zip(alone, batch)}, died_again)
-        finally:
-            for p in alone:
-                p.shutdown()
-        written()
-    drain()
-    bar.close()
-    return interrupted
-
-
-def previous_units(args: Args, records: dict) -> dict:
-    """--resume: the runs the evaluation in --json finished {(env id, run): unit}; a JSON of another evaluation (other
-    tasks, policy, options or protocol) is a UsageError."""
+def previous_episodes(args: Args, records: dict) -> tuple[dict, dict]:
+    """--resume: the episodes the evaluation in --json finished {(env id, run, episode): record} and its warnings
+    {env id: [...]}; a JSON of another evaluation (other tasks, policy, options or protocol) is a UsageError."""
     import json
 
     if args.json is None or not Path(args.json).is_file():
@@ -409,8 +187,8 @@ def previous_units(args: Args, records: dict) -> dict:
     if other:
         raise UsageError(f"--resume: {args.json} evaluates {', '.join(other)} too; give the same -e")
     same = dict(num_episodes=args.num_episodes, runs=args.runs, seed=args.seed, policy_seed=args.policy_seed,
-                camera_size=args.camera_size)
-    units = {}
+                policy_reset=POLICY_RESET, camera_size=args.camera_size)
+    done, warned = {}, {}
     for env_id, t in by_task.items():
         expected = {**same, "policy_label": records[env_id]["policy_label"],
                     "policy_options": records[env_id]["policy_options"]}
@@ -418,12 +196,12 @@ def previous_units(args: Args, records: dict) -> dict:
             if t.get(key) != value:
                 raise UsageError(f"--resume: {args.json} has {key} {t.get(key)!r} for {env_id}; this evaluation "
                                  f"{value!r}")
-        for r in range(args.runs):
-            eps = [ep for ep in t["episodes"] if ep.get("run") == r]
-            if len(eps) == args.num_episodes:
-                units[env_id, r] = dict(run=r, episodes=eps, warnings=t.get("warnings", []) if r == 0 else [],
-                                        interrupted=False)
-    return units
+        for ep in t["episodes"]:
+            if ep.get("run") in range(args.runs) and ep.get("episode") in range(args.num_episodes):
+                done[env_id, ep["run"], ep["episode"]] = ep
+        if (env_id, 0, 0) in done:
+            warned[env_id] = list(t.get("warnings", []))
+    return done, warned
 
 
 def summarised(out: dict, interrupted: bool) -> dict:
@@ -502,6 +280,7 @@ def resolve_env_ids(name: str) -> list[str]:
 
 
 def main(args: Args) -> int:
+    from ms_imagine.eval.episodes import Unit, image_root, run_here, run_in_processes, run_on_ray
     from ms_imagine.policies import KeyframePolicy, policy_class
 
     for flag, value in (("--num-episodes", args.num_episodes), ("--runs", args.runs),
@@ -538,16 +317,22 @@ def main(args: Args) -> int:
             missing = [k for k in ("pick", "place") if k not in first[e].kinds]
             if missing:
                 raise UsageError(f"--policy {args.policy}: it has no {' or '.join(missing)} model for {e}")
-    done = previous_units(args, records) if args.resume else {}
-    todo = [(e, r) for e in env_ids for r in range(args.runs) if (e, r) not in done]
+    if args.ray is not None:
+        from ms_imagine.eval.episodes import ray_connect
+
+        ray_connect(args.ray).shutdown()  # (an unreachable cluster is a user mistake: said before any work)
+    finished, warned = previous_episodes(args, records) if args.resume else ({}, {})
+    todo = [Unit(e, i, runs) for e in env_ids for i in range(args.num_episodes)
+            if (runs := tuple(r for r in range(args.runs) if (e, r, i) not in finished))]
+    total = len(env_ids) * args.num_episodes * args.runs
     if args.resume:
-        print(f"--resume: {len(done)} of {len(done) + len(todo)} runs were done; running {len(todo)}")
-    finished = dict(done)  # (env id, run) -> unit
+        print(f"--resume: {len(finished)} of {total} episodes were done; running {total - len(finished)}")
     demos = {e: p.demo_count(e) for e, p in first.items()}
 
     def task_results() -> list[dict]:
-        return [task_result(args, e, records[e], demos[e], [u for (t, _), u in finished.items() if t == e])
-                for e in env_ids if any(t == e for t, _ in finished)]
+        return [task_result(args, e, records[e], demos[e], [ep for (t, _, _), ep in finished.items() if t == e],
+                            warned.get(e, []))
+                for e in env_ids if any(t == e for t, _, _ in finished)]
 
     def layout(tasks: list[dict]) -> dict:
         return tasks[0] if len(env_ids) == 1 else dict(policy=args.policy, tasks=tasks)
@@ -556,27 +341,39 @@ def main(args: Args) -> int:
         if args.json:
             write_json(args.json, layout(task_results()))
 
-    interrupted = False
-    if args.num_procs == 1:
-        for e, r in todo:
-            policy = first[e] if r == 0 else cls.create(resolved[e], e, args.policy_seed + r)
-            partial = dict(run=r, episodes=[], warnings=[], interrupted=True)
+    from tqdm import tqdm
 
-            def keep(ep, partial=partial, key=(e, r)):
-                partial["episodes"].append(ep)
-                finished[key] = partial
-                written()
+    where = (f" on Ray ({args.ray})" if args.ray is not None else
+             f" in {args.num_procs} processes" if (args.num_procs or 1) > 1 else "")
+    bar = tqdm(total=total - len(finished), desc=f"{len(env_ids)} task{'s' * (len(env_ids) > 1)}{where}",
+               dynamic_ncols=True, disable=args.quiet)
 
-            unit = run_unit(args, e, policy, r, keep)
-            finished[e, r] = unit
-            written()
-            if unit["interrupted"]:
-                interrupted = True
-                break
+    def on_message(msg) -> None:
+        kind, env_id, payload = msg
+        if kind == "warnings":
+            warned[env_id] = payload
+            for w in payload:
+                warnings.warn(w)
+            return  # (written with the task's first episode)
+        finished[env_id, payload["run"], payload["episode"]] = payload
+        bar.update(1)
+        eps = [ep["success_once"] for (t, _, _), ep in finished.items() if t == env_id]
+        bar.set_postfix_str(f"{env_id} success_once={np.mean(eps):.3f}")
+        written()
+
+    def missing(unit):
+        runs = tuple(r for r in unit.runs if (unit.env_id, r, unit.episode) not in finished)
+        return Unit(unit.env_id, unit.episode, runs) if runs else None
+
+    if args.ray is not None:
+        interrupted = run_on_ray(args, resolved, todo, on_message)
+    elif (args.num_procs or 1) > 1:
+        interrupted = run_in_processes(args, resolved, todo, on_message, missing)
     else:
-        interrupted = run_in_processes(args, resolved, todo, finished, written)
+        interrupted = run_here(args, resolved, todo, on_message, {(e, 0): p for e, p in first.items()})
+    bar.close()
     if interrupted:
-        print(f"\ninterrupted: writing the {sum(len(u['episodes']) for u in finished.values())} episodes done",
+        print(f"\ninterrupted: writing the {len(finished)} episodes done",
               file=sys.stderr)
     results = task_results()
     for res in results:

@@ -51,7 +51,7 @@ def test_eval_expert_and_demo_expert_agree(env_id, tmp_path):
     """Seed 1 (and seed 0 where the expert fails seed 1: it fails up to 2% of seeds, BENCHMARKS.md): the same
     outcome, the same key-frame steps and the same number of env steps from both commands; one of the two seeds is
     solved. (Seed 1 first: every task solves it, and the charger's seed 0 plans for a minute.)"""
-    from ms_imagine.eval.run import FINAL_HOLD_STEPS
+    from ms_imagine.eval.episodes import FINAL_HOLD_STEPS
 
     for seed in (1, 0):
         demo, ev = _demo(env_id, seed, tmp_path), _eval(env_id, seed, tmp_path)

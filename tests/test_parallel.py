@@ -1,6 +1,7 @@
-"""`ms-imagine eval --num-procs` and `--resume`: the runs of an evaluation dealt to worker processes give the serial
-JSON episode by episode; an interrupted evaluation continues from its JSON to the uninterrupted one's; a worker
-killed mid-episode has its run tried again, and a run that kills its worker twice is recorded as errored."""
+"""`ms-imagine eval --num-procs`, `--ray` and `--resume`: the episodes of an evaluation dealt to worker processes, or
+to Ray tasks on a cluster, give the serial JSON episode by episode; an interrupted evaluation continues from its JSON
+to the uninterrupted one's, running only the episodes it lacks; a worker killed mid-episode has its episodes tried
+again, and an episode that kills its worker twice is recorded as errored."""
 
 import json
 import os
@@ -32,7 +33,8 @@ class DiesInRunOne(ExpertPolicy):
 
     def run_episode(self, env):
         mark = Path(os.environ["DIES_MARK"])
-        if self.run == 1 and (os.environ["DIES_MODE"] == "always" or not mark.exists()):
+        first = int(env.unwrapped._episode_seed[0]) == 10000
+        if self.run == 1 and first and (os.environ["DIES_MODE"] == "always" or not mark.exists()):
             mark.write_text("died")
             os.kill(os.getpid(), signal.SIGKILL)
         return super().run_episode(env)
@@ -69,16 +71,17 @@ def test_parallel_equals_serial(serial, tmp_path):
 def test_resume_after_ctrl_c_ends_with_the_uninterrupted_json(serial, tmp_path):
     from tests.conftest import interrupt_when
 
-    path = tmp_path / "resumed.json"  # interrupt once run 0 is done and run 1 has begun
-    status, err = interrupt_when([CLI, *EXPERT, "--json", path], "run 1")
+    path = tmp_path / "resumed.json"  # interrupt once the first seed's two runs are done
+    status, err = interrupt_when([CLI, *EXPERT, "--json", path], "| 2/4")
     assert status == 130, err[-2000:]
     cut = json.loads(path.read_text())
-    assert cut["interrupted"] and len([e for e in cut["episodes"] if e["run"] == 0]) == 2
+    done = len(cut["episodes"])
+    assert cut["interrupted"] and 2 <= done < 4
     other = _run(*EXPERT[:-2], "--runs", "3", "--resume", "--json", path)  # another protocol: refused
     assert other.returncode == 2 and "--resume" in other.stderr and "runs" in other.stderr, other.stderr
     out = _run(*EXPERT, "--resume", "--quiet", "--json", path)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "1 of 2 runs were done; running 1" in out.stdout
+    assert f"{done} of 4 episodes were done; running {4 - done}" in out.stdout
     assert _episodes(path) == _episodes(serial) and not json.loads(path.read_text())["interrupted"]
 
 
@@ -96,7 +99,9 @@ def test_a_killed_worker_has_its_run_tried_again_and_nothing_is_lost(mode, seria
     assert len(episodes) == 4
     if mode == "once":  # tried again elsewhere: the serial expert's episodes
         assert _episodes(path) == _episodes(serial)
-    else:  # twice: run 1 is two errored episodes, with the reason, not successes
-        errored = [e for e in episodes if e["run"] == 1]
-        assert all(not e["success_once"] and "again when it ran alone" in e["error"] for e in errored), errored
-        assert [e[:3] for e in _episodes(path) if e[0] == 0] == [e[:3] for e in _episodes(serial) if e[0] == 0]
+    else:  # twice: run 1's first episode is errored, with the reason, not a success; the others are the serial ones
+        errored = [e for e in episodes if e["error"]]
+        assert [(e["run"], e["episode"]) for e in errored] == [(1, 0)], errored
+        assert not errored[0]["success_once"] and "again when it was tried once more" in errored[0]["error"]
+        assert [e for e in _episodes(path) if e[:2] != (1, 10000)] == [e for e in _episodes(serial)
+                                                                       if e[:2] != (1, 10000)]

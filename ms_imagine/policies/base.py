@@ -21,7 +21,10 @@ a way to be built for one task and one run. It is one of two kinds:
     ms-imagine eval -e PhoneOnBase-v1 --policy path/to/mine.py:MyPolicy -n 5
 
 Clouds are (n, 6) world xyz + rgb in [0, 1] float arrays: P_b the object to pick, P_a the placement. A policy is
-built once per task and run (``create(options, env_id, seed)``); the seed is the run's policy seed.
+built for one task and run (``create(options, env_id, seed)``, the run's policy seed) and may serve many of its
+episodes, in any order and in any process. So before each episode eval calls ``reset(seed)`` with a seed of that
+episode alone (``episode_policy_seed``): a policy whose randomness is drawn from it plays an episode the same wherever
+and whenever it runs, which parallel and resumed evaluations rely on.
 """
 
 from __future__ import annotations
@@ -34,7 +37,14 @@ from typing import Any, ClassVar, Optional
 
 import numpy as np
 
-__all__ = ["Keyframe", "NoOptions", "EvalPolicy", "KeyframePolicy", "EpisodePolicy", "EpisodeResult", "options_record"]
+__all__ = ["Keyframe", "NoOptions", "EvalPolicy", "KeyframePolicy", "EpisodePolicy", "EpisodeResult", "options_record",
+           "episode_policy_seed"]
+
+
+def episode_policy_seed(run_seed: int, env_seed: int) -> int:
+    """The seed a policy is reset with for the episode of env seed ``env_seed`` in the run of policy seed
+    ``run_seed``: a function of the two alone (numpy's SeedSequence mixes them), in [0, 2**32)."""
+    return int(np.random.SeedSequence([int(run_seed), int(env_seed)]).generate_state(1)[0])
 
 
 def _identity() -> np.ndarray:
@@ -112,6 +122,10 @@ class EvalPolicy(ABC):
     def create(cls, options, env_id: str, seed: int) -> "EvalPolicy":
         """The policy for one task and one run (``seed``: the run's policy seed)."""
         return cls()
+
+    def reset(self, seed: int) -> None:
+        """Called before each episode with that episode's seed (see the module docstring); reseed any random draws
+        here. The default does nothing (a deterministic policy)."""
 
     def warnings(self, env) -> list[str]:
         """Warnings about running on this task (env just reset), e.g. a model not trained on it."""

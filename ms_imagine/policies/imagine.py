@@ -101,6 +101,9 @@ class ModelPolicy(KeyframePolicy):
         folder = model_folder(options.checkpoint, env_id, cls.name)
         return folder, options.flow_steps if options.flow_steps is not None else flow_steps_of(folder)
 
+    def reset(self, seed: int) -> None:
+        self.model.reseed(seed)
+
     def predict_pick(self, P_b, instruction: str) -> Keyframe:
         return self.model.predict_pick(P_b, instruction, candidates=self.options.candidates)
 

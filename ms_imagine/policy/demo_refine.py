@@ -73,6 +73,9 @@ class DemoRefinedPolicy:
     def kinds(self) -> tuple[str, ...]:
         return self.policy.kinds
 
+    def reseed(self, seed: int) -> None:
+        self.policy.reseed(seed)  # (the snapping to the demos draws nothing)
+
     def instructions(self, kind: str) -> list[str]:
         return self.policy.instructions(kind)
 

@@ -104,6 +104,10 @@ class Policy:
         self.info = info or {}
         self.generator = torch.Generator().manual_seed(seed)
 
+    def reseed(self, seed: int) -> None:
+        """Restart the random draws (the flow's noise, the point subsampling) from ``seed``."""
+        self.generator.manual_seed(int(seed))
+
     @property
     def kinds(self) -> tuple[str, ...]:
         """The key-frame kinds this policy has a model for ("pick", "place")."""
