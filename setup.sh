@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One-command, idempotent setup for a fresh Debian 12/13 machine (CPU or GPU):
 #   1. a Vulkan driver SAPIEN can render with (Mesa lavapipe >= 24.3 on CPU machines),
-#   2. .venv with ms-imagine installed editable with [dev].
+#   2. .venv with ms-imagine installed editable with [dev,ray].
 # A second run finds its stamp and returns in well under a second.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -58,7 +58,7 @@ pip_install() {
 pip_install --upgrade pip setuptools wheel
 # torch first and pinned, so nothing later can pull a CUDA build
 pip_install "torch==2.13.0"
-pip_install -e ".[dev]"
+pip_install -e ".[dev,ray]"
 
 # --- Vulkan ---------------------------------------------------------------------
 if render_ok; then

@@ -1,6 +1,7 @@
 """`ms-imagine demos generate`: motion-planned expert demos as ManiSkill trajectories (.h5 + .json).
 
     ms-imagine demos generate -e StackWine-v1 -n 10 [--seed 0] [--output-dir ROOT] [--num-procs 2] [--append | --overwrite]
+    ms-imagine demos generate -e StackWine-v1 -n 100 --ray auto     # on a Ray cluster: one task per CPU
 
 Runs the task's key-frame expert inside ManiSkill's RecordEpisode (obs_mode "none", control_mode "pd_joint_pos",
 source_type "motionplanning") and writes ROOT/ENV_ID/motionplanning/trajectory.{h5,json}. Only successful episodes
@@ -56,8 +57,12 @@ class Args:
     """add the demos to an existing trajectory file (seeds it already holds are skipped)"""
     overwrite: bool = False
     """replace an existing trajectory file"""
-    num_procs: int = 1
-    """worker processes, each with its own simulator"""
+    num_procs: Optional[int] = None
+    """worker processes, each with its own simulator (default 1); with --ray, the Ray tasks (default: the cluster's
+    CPUs)"""
+    ray: Optional[str] = None
+    """record on the Ray cluster at this address (what ray.init accepts: auto, HOST:PORT, ray://HOST:PORT), one Ray
+    task per share of the seeds; each sends its demos back here. Needs the ray extra on every node"""
     max_attempts_factor: float = 3.0
     """give up after num_demos * this many (+ 10) failed seeds"""
     camera_size: Optional[int] = None
@@ -212,6 +217,52 @@ def _record_star(kw):
     return _record(**kw)
 
 
+def _record_elsewhere(kw) -> tuple[dict, Optional[bytes], Optional[bytes]]:
+    """_record as a Ray task, on a machine that may not see this one's files: into a folder of its own, returning
+    (its counts, the h5 and the json it wrote) for the caller to write."""
+    with tempfile.TemporaryDirectory() as d:
+        stats = _record(**{**kw, "out_dir": d, "quiet": True})
+        h5 = Path(d) / f"{kw['traj_name']}.h5"
+        if not stats["kept"]:
+            return stats, None, None
+        return stats, h5.read_bytes(), h5.with_suffix(".json").read_bytes()
+
+
+def _record_on_ray(ray, jobs: list[dict], out_dir: Path) -> tuple[list[dict], bool]:
+    """The jobs as Ray tasks (one CPU each, one retry where a worker dies): (their counts, whether Ctrl-C came); each
+    finished job's demos are written into out_dir as it ends. A job whose retry died too counts as no demos, with
+    the reason among its failures."""
+    task = ray.remote(num_cpus=1, max_retries=1)(_record_elsewhere)
+    running = {task.remote(job): job for job in jobs}
+    stats: list[dict] = []
+
+    def in_order() -> list[dict]:  # (the jobs' order, so the merged file is the one --num-procs writes)
+        return sorted(stats, key=lambda s: [j["traj_name"] for j in jobs].index(s["part"]))
+
+    try:
+        while running:
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
+            for ref in ready:
+                job = running.pop(ref)
+                try:
+                    counts, h5, js = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    stats.append(dict(kept=0, failed=0, failures={f"job died twice ({type(e).__name__})": 1},
+                                      seconds=0.0, interrupted=False, part=job["traj_name"]))
+                    continue
+                if h5 is not None:
+                    (out_dir / f"{job['traj_name']}.h5").write_bytes(h5)
+                    (out_dir / f"{job['traj_name']}.json").write_bytes(js)
+                stats.append(dict(counts, part=job["traj_name"]))
+    except KeyboardInterrupt:
+        for ref in running:
+            ray.cancel(ref, force=True)
+        return in_order(), True
+    finally:
+        ray.shutdown()
+    return in_order(), False
+
+
 def _merge(parts: list[Path], out_h5: Path) -> None:
     from mani_skill.trajectory.merge_trajectory import merge_trajectories
 
@@ -235,10 +286,15 @@ def main(args: Args) -> int:
     if args.append and exists and not (h5.is_file() and js.is_file()):
         raise UsageError(f"--append: {h5} and {js} must both exist")
     output_dir("--output-dir", h5.parent)
+    ray = None
+    if args.ray is not None:
+        from ms_imagine.eval.episodes import ray_connect, ray_slots
+
+        ray = ray_connect(args.ray)
     skip = _recorded_seeds(js) if args.append and exists else set()
     tmp = Path(tempfile.mkdtemp(prefix=f".{args.traj_name}.partial-", dir=h5.parent))
     max_failures = int(args.num_demos * args.max_attempts_factor) + 10
-    P = min(args.num_procs, args.num_demos)
+    P = min(ray_slots(ray, args.num_procs) if ray is not None else args.num_procs or 1, args.num_demos)
     wants = [args.num_demos // P + (1 if p < args.num_demos % P else 0) for p in range(P)]
     horizon = args.num_demos + max_failures + 1 + len(skip)
     jobs = [
@@ -250,7 +306,9 @@ def main(args: Args) -> int:
     t0 = time.time()
     interrupted = False
     try:
-        if P == 1:
+        if ray is not None:
+            stats, interrupted = _record_on_ray(ray, jobs, tmp)
+        elif P == 1:
             stats = [_record(**jobs[0])]
         else:
             with mp.get_context("spawn").Pool(P) as pool:
@@ -263,7 +321,7 @@ def main(args: Args) -> int:
         interrupted = interrupted or any(s["interrupted"] for s in stats)
         kept = sum(s["kept"] for s in stats)
         failed = sum(s["failed"] for s in stats)
-        parts = [tmp / f"part{p}.h5" for p, s in enumerate(stats) if s["kept"]]
+        parts = [tmp / f"{s.get('part', f'part{p}')}.h5" for p, s in enumerate(stats) if s["kept"]]
         if args.append and exists:
             parts = [h5, *parts]
         if kept == 0:

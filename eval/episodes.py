@@ -320,12 +320,20 @@ def ray_connect(address: str, flag: str = "--ray"):
         import ray
     except ImportError:
         raise UsageError(f"{flag} needs Ray: pip install 'ms-imagine[ray]'") from None
+    host, _, port = address.rpartition(":")
+    if "://" not in address and host and port.isdigit():  # (ray.init waits for an absent head without end)
+        import socket
+
+        try:
+            socket.create_connection((host, int(port)), timeout=10).close()
+        except OSError as e:
+            raise UsageError(f"{flag} {address}: no Ray cluster there ({e.strerror or e})") from None
     try:
         ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+    except ray.exceptions.AuthenticationError as e:  # (a ConnectionError too)
+        raise UsageError(f"{flag} {address}: {str(e).split('. ')[0]} (RAY_AUTH_TOKEN, as on the head)") from None
     except (ConnectionError, RuntimeError, ValueError) as e:
         raise UsageError(f"{flag} {address}: no Ray cluster there ({str(e).splitlines()[0]})") from None
-    except ray.exceptions.AuthenticationError as e:
-        raise UsageError(f"{flag} {address}: {str(e).splitlines()[0]}") from None
     return ray
 
 
@@ -335,12 +343,13 @@ def ray_slots(ray, given: Optional[int]) -> int:
 
 
 def run_on_ray(args, resolved: dict, units: list[Unit], on_message) -> bool:
-    """The units as Ray tasks on the cluster at ``args.ray`` (one CPU each; at most --num-procs at once, default the
-    cluster's CPUs); a task whose worker dies is retried once by Ray. Returns whether Ctrl-C stopped it."""
+    """The units' episodes as Ray tasks on the cluster at ``args.ray``, one episode each (a task's result comes back
+    only when it ends, so a task that dies loses no other episode), one CPU each, at most --num-procs at once (default:
+    the cluster's CPUs); a task whose worker dies is retried once by Ray. Returns whether Ctrl-C stopped it."""
     ray = ray_connect(args.ray)
     task = ray.remote(num_cpus=1, max_retries=1)(_ray_unit)
     slots = ray_slots(ray, args.num_procs)
-    todo, running = list(units), {}
+    todo, running = [Unit(u.env_id, u.episode, (r,)) for u in units for r in u.runs], {}
     try:
         while todo or running:
             while todo and len(running) < slots:

@@ -305,6 +305,10 @@ def main(args: Args) -> int:
             if args.json is not None and Path(folder).resolve() == Path(args.json).resolve():
                 raise UsageError(f"{flag} {folder} is the --json file; give a folder of its own")
             output_dir(flag, folder)
+    if args.ray is not None:
+        from ms_imagine.eval.episodes import ray_connect
+
+        ray_connect(args.ray).shutdown()  # (an unreachable cluster is a user mistake: said before any work)
     digests = {p: sha256(p) for p in inputs if p.is_file()}
     records, first = {}, {}
     for e, options in resolved.items():
@@ -317,10 +321,6 @@ def main(args: Args) -> int:
             missing = [k for k in ("pick", "place") if k not in first[e].kinds]
             if missing:
                 raise UsageError(f"--policy {args.policy}: it has no {' or '.join(missing)} model for {e}")
-    if args.ray is not None:
-        from ms_imagine.eval.episodes import ray_connect
-
-        ray_connect(args.ray).shutdown()  # (an unreachable cluster is a user mistake: said before any work)
     finished, warned = previous_episodes(args, records) if args.resume else ({}, {})
     todo = [Unit(e, i, runs) for e in env_ids for i in range(args.num_episodes)
             if (runs := tuple(r for r in range(args.runs) if (e, r, i) not in finished))]

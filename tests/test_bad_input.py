@@ -154,6 +154,12 @@ CASES = [
     ("report-check-missing", "report r.json --check none.md", 2, "no such file"),
     # ---------------------------------------------------------------- seeds, devices, cameras, file names
     ("eval-seed-negative", "eval -e PhoneOnBase-v1 --policy expert --seed -1", 2, "--seed must be an integer in [0,"),
+    ("eval-ray-nobody-there", "eval -e PhoneOnBase-v1 --policy expert --ray 127.0.0.1:1", 2,
+     "--ray 127.0.0.1:1: no Ray cluster there"),
+    ("eval-ray-auto-none", "eval -e PhoneOnBase-v1 --policy expert --ray auto", 2, "--ray auto: no Ray cluster there"),
+    ("eval-num-procs-zero", "eval -e PhoneOnBase-v1 --policy expert --num-procs 0", 2, "--num-procs must be >= 1"),
+    ("generate-ray-nobody-there", "demos generate -e PhoneOnBase-v1 --ray 127.0.0.1:1 --output-dir gen", 2,
+     "--ray 127.0.0.1:1: no Ray cluster there"),
     ("eval-seed-too-large", "eval -e PhoneOnBase-v1 --policy expert --seed 4294967290 -n 10", 2, "--seed"),
     ("eval-policy-seed-negative", "eval -e PhoneOnBase-v1 --policy-seed -1", 2, "--policy-seed"),
     ("eval-seed-not-a-number", "eval --seed x", 2, "--seed"),

@@ -1,7 +1,8 @@
 """`ms-imagine eval --num-procs`, `--ray` and `--resume`: the episodes of an evaluation dealt to worker processes, or
 to Ray tasks on a cluster, give the serial JSON episode by episode; an interrupted evaluation continues from its JSON
 to the uninterrupted one's, running only the episodes it lacks; a worker killed mid-episode has its episodes tried
-again, and an episode that kills its worker twice is recorded as errored."""
+again, and an episode that kills its worker twice is recorded as errored. `demos generate --ray` records on the
+cluster what --num-procs records here. The Ray tests run against a head they start on 127.0.0.1."""
 
 import json
 import os
@@ -18,6 +19,8 @@ DIES = '''
 import os, signal
 from pathlib import Path
 
+MARK, MODE = Path({mark!r}), {mode!r}  # (written into the file: a Ray worker does not get the test's environment)
+
 from ms_imagine.policies.expert import ExpertPolicy
 
 
@@ -32,10 +35,9 @@ class DiesInRunOne(ExpertPolicy):
         return policy
 
     def run_episode(self, env):
-        mark = Path(os.environ["DIES_MARK"])
         first = int(env.unwrapped._episode_seed[0]) == 10000
-        if self.run == 1 and first and (os.environ["DIES_MODE"] == "always" or not mark.exists()):
-            mark.write_text("died")
+        if self.run == 1 and first and (MODE == "always" or not MARK.exists()):
+            MARK.write_text("died")
             os.kill(os.getpid(), signal.SIGKILL)
         return super().run_episode(env)
 '''
@@ -48,6 +50,36 @@ def _run(*argv, **kw):
 def _episodes(path: Path) -> list[tuple]:
     return [(e["run"], e["seed"], e["success_once"], e["failed_stage"], json.dumps(e.get("keyframe_steps")))
             for e in json.loads(path.read_text())["episodes"]]
+
+
+@pytest.fixture(scope="module")
+def ray_head(tmp_path_factory):
+    """A Ray head on 127.0.0.1 (a real cluster of one node, 2 CPUs, with its own token): (address, environment)."""
+    import secrets
+    import signal
+    import socket
+    import time
+
+    pytest.importorskip("ray")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(32), "RAY_USAGE_STATS_ENABLED": "0"}
+    ray = str(Path(sys.executable).parent / "ray")
+    head = subprocess.Popen([ray, "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}",
+                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats",
+                             "--object-store-memory=100000000", f"--temp-dir={tmp_path_factory.mktemp('ray')}"],
+                            env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    address = f"127.0.0.1:{port}"
+    try:
+        t0 = time.time()
+        while subprocess.run([ray, "status", f"--address={address}"], env=env, capture_output=True).returncode:
+            assert head.poll() is None and time.time() - t0 < 120, "the Ray head did not start"
+            time.sleep(0.5)
+        yield address, env
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)  # (its own session: this head alone, not any other Ray on the machine)
+        head.wait(timeout=60)
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +100,15 @@ def test_parallel_equals_serial(serial, tmp_path):
     assert check.returncode == 0 and "4 episodes compared" in check.stdout, check.stdout
 
 
+def test_ray_equals_serial(serial, ray_head, tmp_path):
+    address, env = ray_head
+    path = tmp_path / "ray.json"
+    out = _run(*EXPERT, "--ray", address, "--json", path, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "on Ray" in out.stderr and "4/4" in out.stderr
+    assert _episodes(path) == _episodes(serial)
+
+
 def test_resume_after_ctrl_c_ends_with_the_uninterrupted_json(serial, tmp_path):
     from tests.conftest import interrupt_when
 
@@ -86,12 +127,16 @@ def test_resume_after_ctrl_c_ends_with_the_uninterrupted_json(serial, tmp_path):
 
 
 @pytest.mark.parametrize("mode", ["once", "always"])
-def test_a_killed_worker_has_its_run_tried_again_and_nothing_is_lost(mode, serial, tmp_path):
+@pytest.mark.parametrize("where", ["processes", "ray"])
+def test_a_killed_worker_has_its_episode_tried_again_and_nothing_is_lost(where, mode, serial, tmp_path, request):
     policy = tmp_path / "dies.py"
-    policy.write_text(DIES)
+    policy.write_text(DIES.format(mark=str(tmp_path / "mark"), mode=mode))
     path = tmp_path / "killed.json"
-    env = {**os.environ, "DIES_MARK": str(tmp_path / "mark"), "DIES_MODE": mode}
-    argv = [*EXPERT, "--num-procs", "2", "--quiet", "--json", path]
+    env = None
+    if where == "ray":
+        address, env = request.getfixturevalue("ray_head")
+    spread = ["--num-procs", "2"] if where == "processes" else ["--ray", address]
+    argv = [*EXPERT, *spread, "--quiet", "--json", path]
     out = _run(*[str(policy) + ":DiesInRunOne" if a == "expert" else a for a in argv], env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     assert (tmp_path / "mark").is_file()  # a worker did die
@@ -105,3 +150,24 @@ def test_a_killed_worker_has_its_run_tried_again_and_nothing_is_lost(mode, seria
         assert not errored[0]["success_once"] and "again when it was tried once more" in errored[0]["error"]
         assert [e for e in _episodes(path) if e[:2] != (1, 10000)] == [e for e in _episodes(serial)
                                                                        if e[:2] != (1, 10000)]
+
+
+def test_demos_generated_on_ray_are_those_of_as_many_processes(ray_head, tmp_path):
+    """`demos generate --ray`: each Ray task records its share of the seeds where it runs and sends it back; the
+    merged trajectory is the one --num-procs writes, seed by seed and action by action."""
+    import h5py
+    import numpy as np
+
+    address, env = ray_head
+    files = {}
+    for name, spread in (("ray", ["--ray", address, "--num-procs", "2"]), ("procs", ["--num-procs", "2"])):
+        out = _run("demos", "generate", "-e", "PhoneOnBase-v1", "-n", "3", "--output-dir", tmp_path / name, *spread,
+                   "--quiet", env=env)
+        assert out.returncode == 0, out.stderr[-2000:]
+        files[name] = tmp_path / name / "PhoneOnBase-v1" / "motionplanning" / "trajectory"
+    seeds = {k: [e["episode_seed"] for e in json.loads(p.with_suffix(".json").read_text())["episodes"]]
+             for k, p in files.items()}
+    assert seeds["ray"] == seeds["procs"] and len(seeds["ray"]) == 3
+    with h5py.File(files["ray"].with_suffix(".h5")) as a, h5py.File(files["procs"].with_suffix(".h5")) as b:
+        assert sorted(a) == sorted(b)
+        assert all(np.array_equal(a[k]["actions"][:], b[k]["actions"][:]) for k in a)
