@@ -38,6 +38,7 @@ __all__ = [
     "voxel_downsample",
     "resample",
     "center",
+    "distance_histogram",
     "pick_action",
     "place_action",
     "rotation_angle_deg",
@@ -359,6 +360,25 @@ def center(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     out = points.clone()
     out[..., :3] = points[..., :3] - c.unsqueeze(-2)
     return out, c
+
+
+@_numpy_in_numpy_out
+def distance_histogram(points: torch.Tensor, bins: int = 32, max_distance: float = 0.4,
+                       max_points: int = 256) -> torch.Tensor:
+    """(..., N, C) -> (..., bins): the shape distribution of a cloud (Osada et al.'s D2): the share of its point pairs
+    at each distance, in ``bins`` equal bins over [0, max_distance] m (farther pairs in the last). Invariant to any
+    rigid motion, and in metres, so size counts; a global descriptor to rank clouds by before registering them. At
+    most ``max_points`` points, evenly strided in input order (deterministic)."""
+    if points.shape[-2] < 2:
+        raise ValueError(f"distance_histogram needs >= 2 points; got {points.shape[-2]}")
+    n = points.shape[-2]
+    xyz = points[..., torch.linspace(0, n - 1, min(n, max_points)).round().long(), :3].double()
+    d = torch.cdist(xyz, xyz)
+    i, j = torch.triu_indices(d.shape[-1], d.shape[-1], offset=1)
+    d = d[..., i, j]
+    idx = (d / max_distance * bins).long().clamp(max=bins - 1)
+    hist = torch.zeros(*d.shape[:-1], bins, dtype=torch.float64).scatter_add_(-1, idx, torch.ones_like(d))
+    return hist / d.shape[-1]
 
 
 # ---------------------------------------------------------------------------------------------------------------

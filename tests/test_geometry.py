@@ -225,3 +225,16 @@ def test_quat_angle_is_the_rotation_between_two_quaternions_of_either_sign():
     assert np.allclose(G.quat_angle(qa, qb), want, atol=1e-9)
     assert np.allclose(G.quat_angle(qa, -qb), want, atol=1e-9)  # q and -q are one rotation
     assert G.quat_angle(qa[0], qa[0]) == pytest.approx(0.0, abs=1e-6) and isinstance(G.quat_angle(qa[0], qb[0]), float)
+
+
+def test_distance_histogram_is_rigid_invariant_batched_and_sees_size(gen):
+    box = torch.rand(2, 300, 6, generator=gen, dtype=torch.float64) * torch.tensor([0.2, 0.1, 0.05, 1, 1, 1])
+    moved = G.transform_points(_random_transforms(1, gen)[0], box)
+    h = G.distance_histogram(box)
+    assert h.shape == (2, 32) and torch.allclose(h.sum(-1), torch.ones(2, dtype=torch.float64))
+    assert torch.allclose(G.distance_histogram(moved), h, atol=1e-12)  # the pair distances do not change
+    assert torch.allclose(G.distance_histogram(box[1]), h[1])  # batched = one by one
+    big = box[0].clone()
+    big[:, :3] *= 2
+    assert (G.distance_histogram(big) - h[0]).abs().sum() > 0.5  # twice the size: another distribution
+    assert np.allclose(G.distance_histogram(box[0].numpy()), h[0].numpy())  # numpy in, numpy out

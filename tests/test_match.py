@@ -89,6 +89,34 @@ def test_an_unseen_instruction_falls_back_to_the_demos_with_the_most_words_in_co
     assert [d.sample.episode_id for d in policy._candidates("place", "place: put the plate in the red rack")] == [0]
 
 
+def test_a_shortlist_registers_only_the_demos_whose_shapes_are_nearest(monkeypatch):
+    """--shortlist K: of the candidate demos, only the K whose clouds' distance histograms are nearest the observed
+    one are registered (the others cost nothing), and the nearest in shape is the one of the observed size."""
+    import ms_imagine.policy.match as match
+    from ms_imagine.dataset import Sample
+
+    def demo(scale, i):
+        pb = np.concatenate([_l_shape(600) * scale, np.full((600, 3), 0.5)], 1)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec([0.3 * i, -0.2, 0.1 * i]).as_matrix()
+        return Sample(pa=pb.astype(np.float32), pb=transform_points(T, pb).astype(np.float32), Ta=np.eye(4, dtype=np.float32),
+                      Tb=np.eye(4, dtype=np.float32), pab=np.zeros((1200, 3), np.float32), kind="pick",
+                      instruction="pick it up", env_id="Toy-v1", episode_id=i, source=f"scale {scale}")
+
+    scales = [0.7, 1.0, 1.5, 2.0]
+    policy = match.MatchPolicy([demo(s, i) for i, s in enumerate(scales)])
+    registered = []
+    real = match.register
+    monkeypatch.setattr(match, "register", lambda a, b, **kw: registered.append(a) or real(a, b, **kw))
+    observed = np.concatenate([_l_shape(500) * 1.5 + [0.3, 0.1, 0.05], np.full((500, 3), 0.5)], 1)
+    best = policy.predict_pick(observed, "pick it up", candidates=4, shortlist=1)
+    assert len(registered) == 1 and best.extra["demo"] == "scale 1.5" and best.alternatives == []
+    two = policy.predict_pick(observed, "pick it up", candidates=4, shortlist=2)
+    assert len(registered) == 2 and len(two.alternatives) == 1  # (the first one's fit was kept)
+    every = policy.predict_pick(observed, "pick it up", candidates=4, shortlist=0)
+    assert len(registered) == 4 and len(every.alternatives) == 3
+
+
 def test_eval_match_uses_the_shipped_demos_or_needs_its_own(tmp_path):
     """--policy match registers to the demo set shipped beside the task's models, as the refinement does; a task
     that ships none needs --demos, and a --demos that is not there is refused."""
@@ -346,7 +374,7 @@ def test_the_match_policy_keeps_the_most_recently_used_observed_clouds(monkeypat
     from ms_imagine.point_registration import Fit
 
     policy = MatchPolicy.__new__(MatchPolicy)
-    policy.voxel, policy._observed, policy._fits, policy._parts = 0.004, {}, {}, {}
+    policy.voxel, policy._observed, policy._fits, policy._parts, policy._shapes = 0.004, {}, {}, {}, {}
     monkeypatch.setattr(MatchPolicy, "_KEEP_OBSERVED", 2)
     clouds = [_l_shape(200) + i for i in range(3)]
     k0, k1 = policy._prepare_observed(clouds[0]), policy._prepare_observed(clouds[1])

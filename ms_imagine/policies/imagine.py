@@ -19,6 +19,7 @@ import tyro
 from ms_imagine.usage import UsageError, at_least
 
 from .base import Keyframe, KeyframePolicy
+from .loading import SHORTLIST
 
 __all__ = ["ImagineOptions", "ImaginePolicy", "ModelPolicy", "model_folder", "model_files", "flow_steps_of"]
 
@@ -41,6 +42,10 @@ class ImagineOptions:
     refine_average: bool = False
     """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged
     frame); with --refine auto, on the tasks it refines (as --refine-metric and --grasp-settle)"""
+    shortlist: int = SHORTLIST
+    """--refine demos: register only the K demos (of the key-frame's kind and text) whose clouds' shapes are nearest
+    the observed ones (their distributions of point distances), so a decision costs K registrations however many
+    demos there are; 0: every demo"""
     flow_steps: Annotated[Optional[int], tyro.conf.arg(aliases=["--steps"])] = None
     """Euler steps per generation (default: the checkpoints' config; --steps is a deprecated alias)"""
     candidates: int = 8
@@ -147,6 +152,7 @@ class ImaginePolicy(ModelPolicy):
         from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy
 
         folder, steps = cls.resolve_models(options, env_id)
+        at_least("--shortlist", options.shortlist, 0)
         beside = Path(folder) / SHIPPED_DEMOS
         refine = options.refine
         if refine == "auto":
@@ -159,10 +165,12 @@ class ImaginePolicy(ModelPolicy):
                                  f"{folder} has no {SHIPPED_DEMOS} beside its models")
             check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
         elif options.refine == "auto":  # the refinement's options apply where auto refines; here it does not
-            options = dataclasses.replace(options, refine_metric="pose", refine_average=False, grasp_settle=False)
+            options = dataclasses.replace(options, refine_metric="pose", refine_average=False, grasp_settle=False,
+                                          shortlist=SHORTLIST)
         else:
             for flag, given in (("--demos", demos is not None), ("--refine-metric", options.refine_metric != "pose"),
                                 ("--refine-average", options.refine_average),
+                                ("--shortlist", options.shortlist != SHORTLIST),
                                 ("--grasp-settle", options.grasp_settle)):
                 if given:
                     raise UsageError(f"{flag} is for --refine demos; this is --refine {refine}")
@@ -197,7 +205,8 @@ class ImaginePolicy(ModelPolicy):
 
         demos = demo_policy("--demos", options.demos) if options.refine == "demos" else None
         model = load_policy(options.checkpoint, seed, options.flow_steps, options.refine, "imagine", required=False,
-                            demos=demos, refine_metric=options.refine_metric, refine_average=options.refine_average)
+                            demos=demos, refine_metric=options.refine_metric, refine_average=options.refine_average,
+                            shortlist=options.shortlist)
         return cls(model, options)
 
     def warnings(self, env) -> list[str]:

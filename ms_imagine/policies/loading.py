@@ -36,6 +36,7 @@ def checkpoint_paths(checkpoint: str | Path, kinds=("pick", "place"), required: 
 
 
 POLICY_PREDICTS = {"imagine": "points", "pose": "pose"}  # --policy -> the models' ImagineConfig.predicts
+SHORTLIST = 10  # demos registered per key-frame (--shortlist; the shipped sets hold 10 of each task: all of them)
 
 
 def shipped_models(env_id: str, policy: str = "imagine") -> Optional[Path]:
@@ -72,7 +73,7 @@ def model_folders(checkpoint: Optional[str], env_ids: list[str], policy: str) ->
 
 def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine: str = "none",
                 policy: str = "imagine", required: bool = True, demos=None, refine_metric: str = "pose",
-                refine_average: bool = False):
+                refine_average: bool = False, shortlist: Optional[int] = None):
     """The pick + place Policy of a checkpoint folder (not `required`: whichever of the two it holds); an unreadable
     or mismatched checkpoint, or models of another --policy, is a UsageError. refine "demos": the Policy snapped to
     the MatchPolicy ``demos`` (ms_imagine.policy.demo_refine)."""
@@ -97,7 +98,7 @@ def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine:
     if refine == "demos":
         from ms_imagine.policy.demo_refine import DemoRefinedPolicy
 
-        return DemoRefinedPolicy(loaded, demos, metric=refine_metric, average=refine_average)
+        return DemoRefinedPolicy(loaded, demos, metric=refine_metric, average=refine_average, shortlist=shortlist)
     return loaded
 
 

@@ -14,6 +14,7 @@ import numpy as np
 from ms_imagine.usage import UsageError, at_least
 
 from .base import Keyframe, KeyframePolicy
+from .loading import SHORTLIST
 
 __all__ = ["MatchOptions", "MatchPolicyRun"]
 
@@ -25,6 +26,10 @@ class MatchOptions:
     set, demos.h5 beside its shipped models)"""
     candidates: int = 8
     """matches per key-frame: the best one is executed, the others tried where it cannot be planned"""
+    shortlist: int = SHORTLIST
+    """register only the K demos (of the key-frame's kind and text) whose clouds' shapes are nearest the observed
+    ones (their distributions of point distances), so a decision costs K registrations however many demos there are;
+    0: every demo"""
     grasp_settle: bool = False
     """plan the place for the object settled in the hand as the grasp's demo's object did when its fingers closed
     (where the candidates' demos settled differently, one render after the lift tells which way); default: held
@@ -46,6 +51,7 @@ class MatchPolicyRun(KeyframePolicy):
         from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy, shipped_models
 
         at_least("--candidates", options.candidates, 1)
+        at_least("--shortlist", options.shortlist, 0)
         demos = options.demos
         if demos is None:
             folder = shipped_models(env_id)
@@ -76,10 +82,12 @@ class MatchPolicyRun(KeyframePolicy):
         return cls(demo_policy("--demos", options.demos), options)  # (deterministic: the seed has no use)
 
     def predict_pick(self, P_b, instruction: str) -> Keyframe:
-        return self.demos.predict_pick(P_b, instruction, candidates=self.options.candidates)
+        return self.demos.predict_pick(P_b, instruction, candidates=self.options.candidates,
+                                       shortlist=self.options.shortlist)
 
     def predict_place(self, P_a, P_b, instruction: str, tcp: np.ndarray, stage: str) -> Keyframe:
-        return self.demos.predict_place(P_a, P_b, instruction, tcp, stage=stage, candidates=self.options.candidates)
+        return self.demos.predict_place(P_a, P_b, instruction, tcp, stage=stage, candidates=self.options.candidates,
+                                        shortlist=self.options.shortlist)
 
     def warnings(self, env) -> list[str]:
         from .loading import settling_warnings

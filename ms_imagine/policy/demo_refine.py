@@ -58,13 +58,13 @@ class DemoRefinedPolicy:
     """An Imagination Policy whose key-frames are snapped to the demos' (see the module docstring)."""
 
     def __init__(self, policy: Policy, demos: MatchPolicy, *, fit_margin: float = 0.15, metric: str = "pose",
-                 average: bool = False) -> None:
+                 average: bool = False, shortlist: int | None = None) -> None:
         if not 0.0 <= fit_margin <= 1.0:
             raise ValueError(f"fit_margin={fit_margin}: must be in [0, 1]")
         if metric not in METRICS:
             raise ValueError(f"metric={metric!r}: must be one of {', '.join(METRICS)}")
         self.policy, self.demos, self.fit_margin, self.metric = policy, demos, fit_margin, metric
-        self.average = average
+        self.average, self.shortlist = average, shortlist
         self.info = policy.info
         self.tcp_in_gripper = demos.tcp_in_gripper  # the returned poses are the demos' grasps
         self._gripper = None if policy.gripper is None else _subsample(policy.gripper["points"])
@@ -95,7 +95,8 @@ class DemoRefinedPolicy:
                      candidates: int = 1) -> Imagination:
         imagined = self.policy.predict_pick(P_b, instruction, steps=steps, stage=stage, candidates=candidates)
         t0 = time.perf_counter()
-        pool = self._pool(self.demos.predict_pick(P_b, instruction, stage=stage, candidates=len(self.demos.demos)))
+        pool = self._pool(self.demos.predict_pick(P_b, instruction, stage=stage, candidates=len(self.demos.demos),
+                                                  shortlist=self.shortlist))
         grasp = imagined.pose @ invert_transform(self.policy.tcp_in_gripper.numpy())
         demo_tcp = invert_transform(self.demos.tcp_in_gripper)
 
@@ -110,7 +111,7 @@ class DemoRefinedPolicy:
                                              candidates=candidates)
         t0 = time.perf_counter()
         pool = self._pool(self.demos.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage,
-                                                   candidates=len(self.demos.demos)))
+                                                   candidates=len(self.demos.demos), shortlist=self.shortlist))
         xyz = _subsample(P_b)
 
         def distance(d: Imagination) -> float:

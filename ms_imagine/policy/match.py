@@ -15,7 +15,9 @@ place where the demo's colour stood (the dish rack's three slots look alike). A 
 over to the observed clouds as T_a T_A^-1 and T_b T_B^-1, and the actions are the imagination policy's
 (ms_imagine.geometry.pick_action, place_action): the grasp T_B T_b^-1 and the object's motion T_A T_a^-1 T_b T_B^-1.
 The best match is returned with the next ``candidates - 1`` matches as alternatives, which the agent tries where a
-pose cannot be planned. A grasp also carries ``extra["settle"]``: how the demo's object settled in its hand as the
+pose cannot be planned. With ``shortlist=K`` only the K demos whose clouds have the nearest shape distributions to the
+observed ones (ms_imagine.geometry.distance_histogram, compared in L1; a place: P_a's and P_b's summed) are
+registered, so a decision costs K registrations however many demos there are. A grasp also carries ``extra["settle"]``: how the demo's object settled in its hand as the
 fingers closed (ms_imagine.dataset.grasp_settling; None where the demo did not record it), which an agent planning
 its place from clouds observed before the grasp applies to the place (eval.agents).
 """
@@ -31,7 +33,7 @@ import numpy as np
 
 from ms_imagine.dataset import (Sample, conditioning_text, episodes_per_env, grasp_settling, read_training_set,
                                 tcp_in_gripper_attr)
-from ms_imagine.geometry import invert_transform, pick_action, place_action, transform_points
+from ms_imagine.geometry import distance_histogram, invert_transform, pick_action, place_action, transform_points
 from ms_imagine.point_registration import Fit, Prepared, prepare, register, register_parts
 
 from .colours import colour_mask, named_colour
@@ -73,6 +75,7 @@ class MatchPolicy:
         self._observed: dict[str, Prepared] = {}
         self._fits: dict[tuple, Fit] = {}  # (demo cloud, observed cloud[, colours]) -> registration
         self._parts: dict[tuple[str, str], Prepared | None] = {}  # (cloud, colour) -> its points of that colour
+        self._shapes: dict[str, np.ndarray] = {}  # cloud -> its distance histogram
 
     @classmethod
     def from_training_set(cls, path: str | os.PathLike, **kw) -> "MatchPolicy":
@@ -113,6 +116,7 @@ class MatchPolicy:
                 del self._observed[old]
                 self._fits = {k: f for k, f in self._fits.items() if k[1] != old}
                 self._parts = {k: p for k, p in self._parts.items() if k[0] != old}
+                self._shapes.pop(old, None)
             self._observed[key] = prepare(np.asarray(cloud, dtype=np.float64)[:, :3], self.voxel)
         return key
 
@@ -130,6 +134,22 @@ class MatchPolicy:
         overlap = [len(words & set(d.text.split())) / len(words | set(d.text.split())) for d in same_kind]
         best = max(overlap)
         return [d for d, o in zip(same_kind, overlap) if o == best]
+
+    def _shape(self, key: str, cloud: np.ndarray) -> np.ndarray:
+        if key not in self._shapes:
+            self._shapes[key] = distance_histogram(np.asarray(cloud, dtype=np.float64)[:, :3])
+        return self._shapes[key]
+
+    def _shortlisted(self, demos: list[_Demo], shortlist: int | None, pb: tuple[str, np.ndarray],
+                     pa: tuple[str, np.ndarray] | None = None) -> list[_Demo]:
+        """The ``shortlist`` demos whose clouds' shape distributions are nearest the observed (key, cloud) ``pb`` and
+        ``pa`` (where given), in their order; all of them where ``shortlist`` is None, 0 or not fewer."""
+        if not shortlist or len(demos) <= shortlist:
+            return demos
+        cost = np.array([np.abs(self._shape(d.key_b, d.sample.pb) - self._shape(*pb)).sum() for d in demos])
+        if pa is not None:
+            cost += [np.abs(self._shape(d.key_a, d.sample.pa) - self._shape(*pa)).sum() for d in demos]
+        return [demos[i] for i in sorted(np.argsort(cost, kind="stable")[:shortlist])]
 
     def _fit(self, demo_key: str, demo_cloud: np.ndarray, observed_key: str) -> Fit:
         """The registration of a demo cloud onto an observed one, computed once per pair: the three key-frames of a
@@ -179,7 +199,7 @@ class MatchPolicy:
         return best
 
     def predict_pick(self, P_b, instruction: str, *, steps: int | None = None, stage: str = "pick",
-                     candidates: int = 1) -> Imagination:
+                     candidates: int = 1, shortlist: int | None = None) -> Imagination:
         """World TCP grasp (4, 4) for the object cloud P_b (n, 6): the best-registered demo's grasp."""
         if candidates < 1:
             raise ValueError(f"candidates={candidates}: must be >= 1")
@@ -188,7 +208,7 @@ class MatchPolicy:
         pb = np.asarray(P_b, dtype=np.float64)
         obs_b = self._prepare_observed(pb)
         ims = []
-        for demo in self._candidates("pick", text):
+        for demo in self._shortlisted(self._candidates("pick", text), shortlist, (obs_b, pb)):
             s = demo.sample
             fb = self._fit(demo.key_b, s.pb, obs_b)
             T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
@@ -204,7 +224,7 @@ class MatchPolicy:
         return best
 
     def predict_place(self, P_a, P_b, instruction: str, current_tcp_pose, *, stage: str = "place",
-                      steps: int | None = None, candidates: int = 1) -> Imagination:
+                      steps: int | None = None, candidates: int = 1, shortlist: int | None = None) -> Imagination:
         """World TCP pose (4, 4) that puts the held object P_b where the best-registered demo put it relative to the
         placement P_a; current_tcp_pose: the TCP pose holding the object as P_b shows it."""
         if stage not in ("place", "preplace"):
@@ -217,7 +237,7 @@ class MatchPolicy:
         tcp = np.asarray(current_tcp_pose, dtype=np.float64)
         obs_a, obs_b = self._prepare_observed(pa), self._prepare_observed(pb)
         ims = []
-        for demo in self._candidates(stage, text):
+        for demo in self._shortlisted(self._candidates(stage, text), shortlist, (obs_b, pb), (obs_a, pa)):
             s = demo.sample
             fa, fb = self._placement_fit(demo, obs_a, pa, instruction), self._fit(demo.key_b, s.pb, obs_b)
             T_a = s.Ta.astype(np.float64) @ invert_transform(fa.T)
