@@ -415,18 +415,18 @@ def update_blocks(text: str, made: dict[str, str]) -> tuple[str, list[str]]:
 USAGE = "ms-imagine report RESULTS... [--chart PNG] [--update DOC | --check DOC]"
 
 
-def _episodes(given: list[str]) -> dict[tuple, dict]:
-    """{(env id, run, seed): episode} of every evaluation under the given files / folders."""
-    out = {}
+def _tasks(given: list[str]):
+    """Every task result of every evaluation under the given files / folders."""
     for item in map(Path, given):
         for path in sorted(item.rglob("*.json")) if item.is_dir() else [item]:
             data = _read(path)
-            if _kind(data) != "eval":
-                continue
-            for t in data["tasks"] if "tasks" in data else [data]:
-                for e in t["episodes"]:
-                    out[t["env_id"], e.get("run", 0), e["seed"]] = e
-    return out
+            if _kind(data) == "eval":
+                yield from data["tasks"] if "tasks" in data else [data]
+
+
+def _episodes(given: list[str]) -> dict[tuple, dict]:
+    """{(env id, run, seed): episode} of every evaluation under the given files / folders."""
+    return {(t["env_id"], e.get("run", 0), e["seed"]): e for t in _tasks(given) for e in t["episodes"]}
 
 
 SAME = ("success_once", "failed_stage", "keyframe_steps")  # what a reproduction must repeat, episode by episode
@@ -462,6 +462,12 @@ def main(args: Args) -> int:
             raise UsageError(f"--same-as {args.same_as}: no episode of the same task, run and seed as the results")
         for line in differences:
             print(line)
+        seeded = {side: {t.get("policy_reset", "run") for t in _tasks(paths)}
+                  for side, paths in (("here", args.results), ("there", [args.same_as]))}
+        if differences and seeded["here"] != seeded["there"]:  # (older JSONs: a run's noise ran on across episodes)
+            print(f"note: the policies were seeded per {' and '.join(sorted(seeded['here']))} here, per "
+                  f"{' and '.join(sorted(seeded['there']))} there: a policy that draws random numbers draws "
+                  f"others, episode by episode")
         print(f"{compared} episodes compared with {args.same_as}: "
               + (f"{len({d.split(':')[0] for d in differences})} differ" if differences else "all the same"))
         return 1 if differences else 0

@@ -164,6 +164,11 @@ def test_same_as_compares_the_episodes_of_the_same_task_run_and_seed(tmp_path):
     assert out.returncode == 0 and "2 episodes compared" in out.stdout and "all the same" in out.stdout, out
     out = report(other, "--same-as", ref)
     assert out.returncode == 1 and "seed 10001: success_once True here, False there" in out.stdout, out
+    assert "note:" not in out.stdout
+    reset = tmp_path / "reset.json"  # one written since policies are reset per episode, against an older one
+    reset.write_text(json.dumps({**json.loads(other.read_text()), "policy_reset": "episode"}))
+    out = report(reset, "--same-as", ref)
+    assert out.returncode == 1 and "seeded per episode here, per run there" in out.stdout, out
     elsewhere = tmp_path / "elsewhere.json"
     elsewhere.write_text(json.dumps({**json.loads(ref.read_text()), "env_id": "StackWine-v1"}))
     out = report(other, "--same-as", elsewhere)
