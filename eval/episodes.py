@@ -132,8 +132,8 @@ class Episodes:
 
         if env_id == self.env_id:
             return
+        self.policies = {k: p for k, p in self.policies.items() if k[0] != self.env_id}  # (the task done with)
         self.close()
-        self.policies = {k: p for k, p in self.policies.items() if k[0] == env_id}
         args = self.args
         video = args.video_dir is not None
         self.env = make_env(env_id, args.camera_size, args.video_size if video else None)
