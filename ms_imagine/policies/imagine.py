@@ -209,6 +209,15 @@ class ImaginePolicy(ModelPolicy):
                             shortlist=options.shortlist)
         return cls(model, options)
 
+    def demo_count(self, env_id: str) -> Optional[int]:
+        """Refined by demos: the demos of env_id it registers to (the models' own where that set is theirs)."""
+        demos = getattr(self.model, "demos", None)
+        if demos is None:
+            return super().demo_count(env_id)
+        from ms_imagine.dataset import demos_of_task
+
+        return demos_of_task(demos.info["pick"].get("data_summary"), env_id)
+
     def warnings(self, env) -> list[str]:
         from .loading import settling_warnings
 
