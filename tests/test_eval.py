@@ -207,7 +207,9 @@ def test_sparse_video_recorder_renders_every_kth_step(tmp_path):
 
     from ms_imagine.wrappers import SparseVideoRecorder
 
-    env = R.make_env("PhoneOnBase-v1", 48, video_size=64)
+    from ms_imagine.eval.episodes import make_env
+
+    env = make_env("PhoneOnBase-v1", 48, video_size=64)
     rec = SparseVideoRecorder(env, str(tmp_path / "v"), every=3, save_on_reset=True)
     renders = []
     orig = env.render

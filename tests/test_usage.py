@@ -51,7 +51,7 @@ def test_eval_flags_of_another_policy_are_refused():
     assert_usage_error(run("eval", "--policy", "expert", "--demos", "x.h5"), "--demos", "--policy imagine / match",
                        "of --policy expert (its options: none)")
     assert_usage_error(run("eval", "--policy", "match", "--refine", "demos"), "--refine", "--policy imagine",
-                       "its options: --demos, --candidates, --grasp-settle")
+                       "its options: --demos, --candidates, --shortlist, --grasp-settle")
     assert_usage_error(run("eval", "--policy", "match", "--checkpoint", "ck"), "--checkpoint",
                        "--policy imagine / pose")
     # a task without shipped models needs --checkpoint (MugTree-v1 declares no MODELS)
