@@ -342,11 +342,10 @@ def ray_slots(ray, given: Optional[int]) -> int:
     return given if given is not None else max(1, int(ray.cluster_resources().get("CPU", 1)))
 
 
-def run_on_ray(args, resolved: dict, units: list[Unit], on_message) -> bool:
-    """The units' episodes as Ray tasks on the cluster at ``args.ray``, one episode each (a task's result comes back
+def run_on_ray(ray, args, resolved: dict, units: list[Unit], on_message) -> bool:
+    """The units' episodes as Ray tasks on the cluster ``ray`` is connected to (ray_connect), one episode each (a task's result comes back
     only when it ends, so a task that dies loses no other episode), one CPU each, at most --num-procs at once (default:
     the cluster's CPUs); a task whose worker dies is retried once by Ray. Returns whether Ctrl-C stopped it."""
-    ray = ray_connect(args.ray)
     task = ray.remote(num_cpus=1, max_retries=1)(_ray_unit)
     slots = ray_slots(ray, args.num_procs)
     todo, running = [Unit(u.env_id, u.episode, (r,)) for u in units for r in u.runs], {}

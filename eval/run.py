@@ -305,10 +305,11 @@ def main(args: Args) -> int:
             if args.json is not None and Path(folder).resolve() == Path(args.json).resolve():
                 raise UsageError(f"{flag} {folder} is the --json file; give a folder of its own")
             output_dir(flag, folder)
+    ray = None
     if args.ray is not None:
         from ms_imagine.eval.episodes import ray_connect
 
-        ray_connect(args.ray).shutdown()  # (an unreachable cluster is a user mistake: said before any work)
+        ray = ray_connect(args.ray)  # (an unreachable cluster is a user mistake: said before any work)
     digests = {p: sha256(p) for p in inputs if p.is_file()}
     records, first = {}, {}
     for e, options in resolved.items():
@@ -366,7 +367,7 @@ def main(args: Args) -> int:
         return Unit(unit.env_id, unit.episode, runs) if runs else None
 
     if args.ray is not None:
-        interrupted = run_on_ray(args, resolved, todo, on_message)
+        interrupted = run_on_ray(ray, args, resolved, todo, on_message)
     elif (args.num_procs or 1) > 1:
         interrupted = run_in_processes(args, resolved, todo, on_message, missing)
     else:
