@@ -359,6 +359,13 @@ class ImagineTaskEnv(BaseEnv):
         g = self.object_goal_pose()
         return Pose.create_from_pq(g.p + torch.tensor([0.0, 0.0, self.PREPLACE_HEIGHT], device=self.device), g.q)
 
+    def object_preplace_options(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every preplace pose of moved_object the task would accept, as (B, K, 4, 4) world poses and a (B, K) mask of
+        those in use: the execution's preplace_error is measured to the nearest (default: object_preplace_pose alone;
+        a task with several goals, such as a tree's branches, lists each)."""
+        T = self.object_preplace_pose().to_transformation_matrix()[:, None]
+        return T, torch.ones(T.shape[:2], dtype=torch.bool, device=self.device)
+
     def _goal_detected(self) -> torch.Tensor:
         """(B,) bool: the task's RLBench DetectedCondition(s)."""
         raise NotImplementedError

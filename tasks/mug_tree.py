@@ -168,6 +168,8 @@ class MugTreeEnv(RealRobotTaskEnv):
         self.hang_tilt = torch.zeros(B, device=self.device)
         self.hang_clearance = torch.zeros(B, device=self.device)
         self.hang_ok = torch.zeros(B, dtype=torch.bool, device=self.device)  # the chosen candidate met the constraints
+        self.hang_options = torch.zeros(B, _MAX_BRANCHES, 2, len(_HANG_VARIANTS), dtype=torch.bool,
+                                        device=self.device)  # which place candidates met them
         # mug points and a hand proxy (TCP frame) for choosing a clear branch
         self._plan_mug_pts = self._mug_pts[::4].clone()
         g = np.stack(np.meshgrid([-0.03, 0.0, 0.03], np.linspace(-0.1, 0.1, 7), [-0.13, -0.09, -0.05]), -1)
@@ -342,6 +344,7 @@ class MugTreeEnv(RealRobotTaskEnv):
         self.hang_tilt[sel] = pick(tilt)[sel]
         self.hang_clearance[sel] = pick(clear)[sel]
         self.hang_ok[sel] = pick(ok)[sel]
+        self.hang_options[sel] = ok[sel]
         # grasp twin: the hand's x axis at the place key-frame away from the robot
         Mg = self._hang_pose(self.hang_branch, self.hang_side, self.hang_along, self.hang_tilt)
         x_tcp = Mg[:, :3, 1]  # tcp x = flip * mug y, for flip = +1
@@ -375,6 +378,16 @@ class MugTreeEnv(RealRobotTaskEnv):
         T = self._hang_pose(self.hang_branch, self.hang_side, torch.full_like(self.hang_along, _PREPLACE_ALONG),
                             self.hang_tilt)
         return Pose.create_from_pq(T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3]))
+
+    def object_preplace_options(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The preplace of every place candidate that met the constraints (any branch, side and tilt), and the chosen
+        one: a policy may hang the mug on any branch."""
+        br, sd, _, tilt = self._candidates()
+        T = self._hang_pose(br, sd, torch.full_like(tilt, _PREPLACE_ALONG), tilt)
+        B = self.num_envs
+        chosen = (br == self.hang_branch[:, None, None, None]) & (sd == self.hang_side[:, None, None, None])
+        chosen &= tilt == self.hang_tilt[:, None, None, None]
+        return T.reshape(B, -1, 4, 4), (self.hang_options | chosen).reshape(B, -1)
 
     def threaded(self) -> torch.Tensor:
         """(B,) bool: the axis of an active branch crosses the handle's mid-plane (mug y = 0) inside its opening."""

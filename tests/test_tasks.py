@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import ms_imagine  # noqa: F401  (registers the env ids)
+from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion
 from ms_imagine.perception import EmptySegmentationError, observe, segment_roles
 from ms_imagine.tasks import ALL_TASKS, RLBENCH_TASKS, ImagineTaskEnv, Keyframe
 
@@ -147,6 +148,37 @@ def test_success_at_goal_pose_and_not_3cm_off(env):
         obj.set_pose(type(goal).create(p))
         assert not bool(base.evaluate()["success"][0]), f"3 cm off ({off}) still counts as success"
     env.reset(seed=SEED)
+
+
+def test_the_preplace_options_hold_the_preplace_pose(env):
+    """The preplace poses a task accepts (the execution measures its preplace_error to the nearest) include its own."""
+    base = env.unwrapped
+    if not _has_place(base):
+        pytest.skip("pick-only task")
+    env.reset(seed=SEED)
+    poses, usable = base.object_preplace_options()
+    assert poses.shape[:2] == usable.shape and poses.shape[0] == base.num_envs and bool(usable[0].any())
+    own = base.object_preplace_pose().to_transformation_matrix()[0]
+    assert min(float((T - own).abs().max()) for T, ok in zip(poses[0], usable[0]) if ok) < 1e-5
+
+
+def test_a_mug_hung_from_any_of_its_preplace_options_branches_is_threaded():
+    """MugTree-v1 accepts the mug on any branch: each usable preplace option's place (threaded along its branch) is a
+    hang, and the options reach more than one branch."""
+    env = gym.make("MugTree-v1", obs_mode="none", control_mode="pd_joint_pos", camera_size=CAMERA_SIZE)
+    base = env.unwrapped
+    branches = set()
+    for seed in (SEED, SEED + 1):
+        env.reset(seed=seed)
+        _, usable = base.object_preplace_options()
+        br, sd, along, tilt = (x.reshape(-1) for x in base._candidates())
+        for i in usable[0].nonzero()[:, 0].tolist():
+            T = base._hang_pose(br[i:i + 1], sd[i:i + 1], along[i:i + 1], tilt[i:i + 1])
+            base.mug.set_pose(type(base.mug.pose).create_from_pq(T[:, :3, 3], matrix_to_quaternion(T[:, :3, :3])))
+            assert bool(base.threaded()[0]), (seed, i)
+            branches.add((seed, int(br[i])))
+    assert len(branches) > 2
+    env.close()
 
 
 def test_multi_cycle_success_at_goal_and_not_3cm_off(env):

@@ -34,7 +34,7 @@ import sapien
 
 from mani_skill.utils.structs.pose import Pose, to_sapien_pose
 
-from ms_imagine.geometry import quat_angle
+from ms_imagine.geometry import matrix_to_pose, quat_angle
 from ms_imagine.sim import collision_mesh, entity_points, mesh_file
 
 from .backend import PandaPlanner, quiet
@@ -350,10 +350,14 @@ class KeyframeExecutor:
 
     def _reached_preplace(self) -> None:
         """Record the preplace key-frame's step and ``preplace_error``: (mm, deg) between the moved object and the
-        task's preplace pose for it, before any contact (the place's precision, as ground truth for diagnosis; the
-        angle counts a spin about an axis of symmetry too)."""
+        nearest of the task's preplace poses for it (object_preplace_options; nearest in translation), before any
+        contact (the place's precision, as ground truth for diagnosis; the angle counts a spin about an axis of
+        symmetry too)."""
         self.keyframe_steps["preplace"] = self.steps
-        self.preplace_error = pose_gap(self.base.object_preplace_pose().sp, self.base.moved_object.pose.sp)
+        poses, usable = self.base.object_preplace_options()
+        held = self.base.moved_object.pose.sp
+        gaps = [pose_gap(P, held) for P, ok in zip(matrix_to_pose(poses[0]), usable[0].tolist()) if ok]
+        self.preplace_error = min(gaps)
 
     def place_screw(self, place_pose: PoseOrFn) -> None:
         """The place stage along the screw from the TCP pose after the pick to the place pose (cfg.place_motion
