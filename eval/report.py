@@ -15,8 +15,10 @@ The report prints every table its inputs cover:
   counts it: its overall rate is the product), overall, and the key-frame expert as the oracle;
 - ``articulated``: the microwave's grasp (the handle held after the pick) and open (success), and the oracle;
 - ``pick-part``: the pick-part ablation's min / mean / max errors;
-- ``detail NAME``: one evaluation task by task (successes, standard error, episode length, wall time, how the
-  failures ended, the paper's figure).
+- ``detail NAME``: one evaluation task by task (successes, the standard error over the runs and the binomial one over
+  the episodes, episode length, wall time, how the failures ended, the paper's figure);
+- ``causes NAME``: its failures by cause (a key-frame not planned, dropped, an error, executed and missed), with the
+  median preplace error and grasp shift of the misses and of the successes.
 
 ``--update FILE`` rewrites each block of FILE between ``<!-- report TABLE -->`` and ``<!-- /report -->`` with that
 table (BENCHMARKS.md's result tables are such blocks, made from docs/results); ``--check FILE`` exits 1 where a
@@ -211,6 +213,54 @@ def _failures(episodes: list[dict]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(ends.items())) or "-"
 
 
+_NOT_PLANNED = {"pre_pick": "pick", "pick": "pick", "lift": "pick", "preplace": "preplace", "place": "place"}
+
+
+def _failure_cause(ep: dict) -> str:
+    """How a failed episode ended: "pick", "preplace" or "place" not planned (in any cycle), "error", "dropped" (a pick
+    that held nothing, the rest executed) or "executed" (every motion ran and the goal was missed)."""
+    stage = ep.get("failed_stage")
+    if stage and stage != "retreat":  # (the object was released where it went before a retreat that failed)
+        return _NOT_PLANNED.get(re.sub(r"_\d+$", "", stage), "error")
+    if ep.get("error"):
+        return "error"
+    return "dropped" if not all((ep.get("held_after_pick") or {}).values()) else "executed"
+
+
+def _median_gap(episodes: list[dict], key: str) -> str:
+    """The median (mm / deg) over the episodes of their first record of ``key`` (preplace_error, grasp_shift)."""
+    gaps = [next(iter(e[key].values())) for e in episodes if e.get(key)]
+    if not gaps:
+        return "-"
+    return (f"{sorted(g['mm'] for g in gaps)[len(gaps) // 2]:.1f} / {sorted(g['deg'] for g in gaps)[len(gaps) // 2]:.1f}"
+            f" ({len(gaps)})")
+
+
+def causes_table(data: dict) -> str:
+    """One evaluation's failures by cause, task by task (``data`` as markdown_table's): the episodes whose key-frames
+    could not be planned (by the first that could not), that dropped the object, that ended in an error, and that
+    executed every motion and missed; with the median preplace error (the held object at the preplace key-frame
+    against the nearest pose the task accepts there) of the executed misses beside the successes', and the median
+    grasp shift of each (how far closing the fingers turned the object in the hand)."""
+    from ms_imagine.eval.paper import short_name
+
+    lines = ["| task | failures | not planned: pick / preplace / place | dropped | error | executed, missed | "
+             "preplace error mm / deg (episodes): missed | successes | grasp shift mm / deg: missed | successes |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for t in data["tasks"] if "tasks" in data else [data]:
+        eps = t["episodes"]
+        failed = [e for e in eps if not e["success_once"]]
+        causes = Counter(_failure_cause(e) for e in failed)
+        missed = [e for e in failed if _failure_cause(e) == "executed"]
+        won = [e for e in eps if e["success_once"]]
+        lines.append(f"| {short_name(t['env_id'])} | {len(failed)}/{len(eps)} | "
+                     f"{causes['pick']} / {causes['preplace']} / {causes['place']} | {causes['dropped']} | "
+                     f"{causes['error']} | {causes['executed']} | {_median_gap(missed, 'preplace_error')} | "
+                     f"{_median_gap(won, 'preplace_error')} | {_median_gap(missed, 'grasp_shift')} | "
+                     f"{_median_gap(won, 'grasp_shift')} |")
+    return "\n".join(lines)
+
+
 def markdown_table(data: dict, demos: int = 10) -> str:
     """One evaluation task by task (``data``: {"policy", "tasks"} or one task's JSON), the paper's figure beside."""
     from ms_imagine.eval.paper import paper_row as row_of, paper_success, short_name
@@ -219,8 +269,10 @@ def markdown_table(data: dict, demos: int = 10) -> str:
     policy = data.get("policy") or tasks[0].get("policy")
     paper_row = _paper_row(tasks[0], policy) if tasks else row_of(policy)
     paper_col = "paper, expert" if paper_row == "expert" else f"paper, {paper_row} ({demos} demos)"
-    lines = [f"| task | successes | success_once | success_at_end | episode_len | wall s / episode | failures | "
-             f"{paper_col} |", "|---|---|---|---|---|---|---|---|"]
+    from ms_imagine.eval.run import episode_std_err
+
+    lines = [f"| task | successes | success_once | +- over episodes | success_at_end | episode_len | wall s / episode | "
+             f"failures | {paper_col} |", "|---|---|---|---|---|---|---|---|---|"]
     means = []
     for t in tasks:
         eps = t["episodes"]
@@ -228,10 +280,10 @@ def markdown_table(data: dict, demos: int = 10) -> str:
         wall = sum(e.get("wall_s", 0.0) for e in eps) / max(len(eps), 1)
         means.append(t["success_once"])
         lines.append(f"| {short_name(t['env_id'])} | {k}/{len(eps)} | {_pct(t['success_once'], t['std_err'])} | "
-                     f"{_pct(t['success_at_end'])} | {t['episode_len']:.0f} | {wall:.1f} | {_failures(eps)} | "
+                     f"{_pct(episode_std_err(eps))} | {_pct(t['success_at_end'])} | {t['episode_len']:.0f} | {wall:.1f} | {_failures(eps)} | "
                      f"{_paper(paper_success(t['env_id'], paper_row, demos))} |")
     if len(tasks) > 1:
-        lines.append(f"| mean | | {100 * sum(means) / len(means):.1f} | | | | | |")
+        lines.append(f"| mean | | {100 * sum(means) / len(means):.1f} | | | | | | |")
     return "\n".join(lines)
 
 
@@ -387,6 +439,7 @@ def tables(evals: list[Evaluation], pickpart: dict[str, dict]) -> dict[str, str]
             out[name] = table
     for e in evals:
         out[f"detail {e.name}"] = markdown_table(dict(policy=e.policy, tasks=e.tasks), e.demos or 10)
+        out[f"causes {e.name}"] = causes_table(dict(policy=e.policy, tasks=e.tasks))
     return out
 
 

@@ -214,6 +214,7 @@ def summarised(out: dict, interrupted: bool) -> dict:
     out["success_once_per_run"] = per_run
     out["success_once"] = float(np.mean(per_run)) if per_run else 0.0
     out["std_err"] = std_err(per_run) if len(per_run) > 1 else _binomial_se(out["success_once"], len(eps))
+    out["std_err_episodes"] = episode_std_err(eps)
     out["interrupted"] = interrupted
     # in how many episodes a policy's first choice could not be planned, per key-frame (its twin is another choice)
     keys = sorted({k for e in eps for k in e.get("pose_chosen", {})})
@@ -247,6 +248,15 @@ def policy_record(cls, spec: str, options, digests: dict[Path, str]) -> dict:
 
 def _binomial_se(p: float, n: int) -> float:
     return float(math.sqrt(p * (1 - p) / n)) if n else 0.0
+
+
+def episode_std_err(episodes: list[dict]) -> float:
+    """The binomial standard error over the distinct episodes (seeds) of a task's result: the runs of an evaluation
+    replay the same seeds, so the spread over runs hides how much another set of episodes would differ."""
+    seeds = {e["seed"] for e in episodes}
+    if not seeds:
+        return 0.0
+    return _binomial_se(float(np.mean([e["success_once"] for e in episodes])), len(seeds))
 
 
 def _summarise(episodes: list[dict]) -> dict:

@@ -12,7 +12,7 @@ from ms_imagine.usage import UsageError
 
 JSON_KEYS = {"env_id", "policy", "policy_label", "policy_options", "paper_row", "ms_imagine_version", "files",
              "num_episodes", "runs", "seed", "policy_seed", "camera_size", "success_once", "success_at_end", "std_err",
-             "episodes", "episode_len"}
+             "std_err_episodes", "episodes", "episode_len"}
 
 
 def _args(tmp_path, **kw):
@@ -29,7 +29,7 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     assert JSON_KEYS <= set(data)
     assert data["env_id"] == env_id and data["policy"] == "expert" and data["num_episodes"] == 1
     assert data["policy_options"] == {} and data["paper_row"] == "expert" and data["files"] == {}
-    assert isinstance(data["success_once"], float) and data["success_once"] == 1.0
+    assert isinstance(data["success_once"], float) and data["success_once"] == 1.0 and data["std_err_episodes"] == 0.0
     (ep,) = data["episodes"]
     assert ep["seed"] == R.TEST_SEED and ep["success_once"] and ep["failed_stage"] is None
     assert ep["held_after_pick"] == {"pick": True}  # the pick completion the real-robot table counts

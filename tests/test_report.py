@@ -14,9 +14,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _episodes(flags: list[dict], runs: int = 1) -> list[dict]:
     n = len(flags) // runs
-    return [dict(success_once=f.get("success", False), success_at_end=f.get("success", False), episode_len=100,
-                 wall_s=1.0, failed_stage=None if f.get("success") else "preplace", error=None, run=i // n,
-                 episode=i % n, **{k: v for k, v in f.items() if k != "success"}) for i, f in enumerate(flags)]
+    return [{**dict(success_once=f.get("success", False), success_at_end=f.get("success", False), episode_len=100,
+                    wall_s=1.0, failed_stage=None if f.get("success") else "preplace", error=None, run=i // n,
+                    episode=i % n, seed=1000 + i % n), **{k: v for k, v in f.items() if k != "success"}}
+            for i, f in enumerate(flags)]
 
 
 def _task(env_id: str, flags: list[dict], policy: str = "imagine", demos=10, runs: int = 1) -> dict:
@@ -70,7 +71,8 @@ def test_report_groups_json_files_into_evaluations_and_builds_the_paper_tables(r
         ("imagine_5", "imagine", 5, 1), ("imagine_10", "imagine", 10, 5), ("experts", "expert", None, 1)]
     made = tables(evals, pickpart)
     assert set(made) == {"main", "real-robot", "long-horizon", "articulated", "pick-part",
-                         "detail imagine_5", "detail imagine_10", "detail experts"}
+                         "detail imagine_5", "detail imagine_10", "detail experts", "causes imagine_5",
+                         "causes imagine_10", "causes experts"}
     main = made["main"].splitlines()
     # phone 3/4, wine 4/4, the other four RLBench tasks not evaluated: no mean
     assert "| Imagination Policy (ms-imagine) | 10 | 75.0 +- 0.0 | 100.0 +- 0.0 | - | - | - | - | - |" in main
@@ -85,6 +87,8 @@ def test_report_groups_json_files_into_evaluations_and_builds_the_paper_tables(r
     assert "| open-microwave | Imagination Policy (ms-imagine) | 10 | 50.0 | 25.0 +- 0.0 | - | 69.33 / 90.66 |" in made["articulated"]
     assert "| pickpart/seeds_10000 | 100 runs, seeds 10000+ | 0.10 / 2.50 / 9.00 | 0.10 / 0.40 / 1.20 |" in made["pick-part"]
     assert made["detail imagine_10"] == markdown_table(dict(policy="imagine", tasks=evals[1].tasks), 10)
+    # beside the error over runs, the binomial one over the distinct episodes: phone 3 of 4, sqrt(3/4 * 1/4 / 4)
+    assert "| phone-on-base | 3/4 | 75.0 +- 0.0 | 21.7 | 75.0 |" in made["detail imagine_10"]
 
 
 def test_report_blocks_are_rewritten_and_unknown_ones_named(results):
@@ -173,3 +177,23 @@ def test_same_as_compares_the_episodes_of_the_same_task_run_and_seed(tmp_path):
     elsewhere.write_text(json.dumps({**json.loads(ref.read_text()), "env_id": "StackWine-v1"}))
     out = report(other, "--same-as", elsewhere)
     assert out.returncode == 2 and "no episode of the same task, run and seed" in out.stderr, out
+
+
+def test_the_causes_table_sorts_failures_by_how_they_ended():
+    """One failure of each kind, two executed misses and two successes: each counted once, the medians of each
+    group's preplace error and grasp shift beside (the first record of each episode; a cycle's suffix ignored)."""
+    from ms_imagine.eval.report import causes_table
+
+    def gap(mm, deg):
+        return {"preplace": {"mm": mm, "deg": deg}}
+
+    flags = [dict(success=True, preplace_error=gap(2.0, 1.0), grasp_shift={"pick": {"mm": 1.0, "deg": 0.5}}),
+             dict(success=True, preplace_error=gap(4.0, 3.0), grasp_shift={"pick": {"mm": 3.0, "deg": 1.5}}),
+             dict(failed_stage="pre_pick"), dict(failed_stage="preplace_1"), dict(failed_stage="place"),
+             dict(failed_stage=None, error="error: RuntimeError: x"),
+             dict(failed_stage=None, held_after_pick={"pick": False}),
+             dict(failed_stage=None, preplace_error=gap(50.0, 40.0), held_after_pick={"pick": True}),
+             dict(failed_stage=None, preplace_error=gap(70.0, 20.0), held_after_pick={"pick": True})]
+    table = causes_table(_task("StackWine-v1", flags))
+    assert table.splitlines()[2] == ("| stack-wine | 7/9 | 1 / 1 / 1 | 1 | 1 | 2 | 70.0 / 40.0 (2) | 4.0 / 3.0 (2) | - | "
+                                     "3.0 / 1.5 (2) |")
