@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Prepared", "Fit", "prepare", "register", "register_parts", "fit_share", "start_rotations",
-           "chamfer_distance"]
+__all__ = ["Prepared", "Fit", "prepare", "register", "register_parts", "register_yaw", "fit_share",
+           "start_rotations", "yaw_rotations", "chamfer_distance"]
 
 
 @dataclass(frozen=True)
@@ -79,22 +79,31 @@ _SIGNED_PERMUTATIONS = _proper_signed_permutations()  # the 24 rotations of the 
 def start_rotations(source: Prepared, target: Prepared, yaw_steps: int = 12) -> list[np.ndarray]:
     """(3, 3) rotations to start from: the PCA-frame alignments (target axes M source axes^T for the 24 proper
     signed permutations M) and ``yaw_steps`` turns about the world z axis."""
-    out = [target.axes @ M @ source.axes.T for M in _SIGNED_PERMUTATIONS]
-    for a in np.arange(yaw_steps) * 2 * np.pi / yaw_steps:
+    return [target.axes @ M @ source.axes.T for M in _SIGNED_PERMUTATIONS] + yaw_rotations(yaw_steps)
+
+
+def yaw_rotations(steps: int, first: float = 0.0) -> list[np.ndarray]:
+    """``steps`` (3, 3) turns about the world z axis, evenly spaced from ``first`` (rad)."""
+    out = []
+    for a in first + np.arange(steps) * 2 * np.pi / steps:
         c, s = np.cos(a), np.sin(a)
         out.append(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
     return out
 
 
-def fit_share(T: np.ndarray, source: Prepared, target: Prepared, inlier_dist: float) -> tuple[float, float]:
-    """(fit, rmse) of ``T @ source`` against ``target`` (see Fit)."""
+def fit_share(T: np.ndarray, source: Prepared, target: Prepared, inlier_dist: float,
+              part: bool = False) -> tuple[float, float]:
+    """(fit, rmse) of ``T @ source`` against ``target`` (see Fit); ``part``: the source is a part of the target's
+    scene (a crop), so the fit is the share of the source's points near the target alone."""
     moved = source.points @ T[:3, :3].T + T[:3, 3]
     _, d_st = target.tree.batch_nearest_neighbor_search(moved)
-    back = (target.points - T[:3, 3]) @ T[:3, :3]  # T^-1 @ target
-    _, d_ts = source.tree.batch_nearest_neighbor_search(back)
-    d_st, d_ts = np.sqrt(np.asarray(d_st, dtype=np.float64)), np.sqrt(np.asarray(d_ts, dtype=np.float64))
+    d_st = np.sqrt(np.asarray(d_st, dtype=np.float64))
     inl = d_st <= inlier_dist
-    fit = min(float(inl.mean()), float((d_ts <= inlier_dist).mean()))
+    fit = float(inl.mean())
+    if not part:
+        back = (target.points - T[:3, 3]) @ T[:3, :3]  # T^-1 @ target
+        _, d_ts = source.tree.batch_nearest_neighbor_search(back)
+        fit = min(fit, float((np.sqrt(np.asarray(d_ts, dtype=np.float64)) <= inlier_dist).mean()))
     rmse = float(np.sqrt(np.mean(d_st[inl] ** 2))) if inl.any() else float("inf")
     return fit, rmse
 
@@ -107,10 +116,42 @@ def _gicp(source: Prepared, target: Prepared, T0: np.ndarray, radius: float, ite
     return np.asarray(r.T_target_source, dtype=np.float64)
 
 
+def _yaw_step(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The (4, 4) turn about the z axis and translation that best moves the (n, 3) points ``src`` onto their matches
+    ``dst`` in least squares (the 2-D Procrustes solution in xy; z by the mean offset)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    a, b = src[:, :2] - cs[:2], dst[:, :2] - cd[:2]
+    angle = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a * b).sum())
+    c, s = np.cos(angle), np.sin(angle)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = cd - T[:3, :3] @ cs
+    return T
+
+
+def register_yaw(source: Prepared, target: Prepared, T0: np.ndarray, *, inlier_dist: float = 0.005,
+                 coarse_radius: float = 0.03, iterations: int = 30, part: bool = False) -> Fit:
+    """The rigid T with T @ source ~ target that differs from ``T0`` by a turn about the world z axis and a
+    translation only (point-to-point ICP in those 4 degrees of freedom, its correspondence radius shrinking from
+    ``coarse_radius`` to 2 ``inlier_dist``): for clouds that both stand on the table, where a part that is symmetric
+    about its own axis (a branch, a peg) leaves that roll to a 6-DoF fit. ``part`` as in fit_share."""
+    T = np.asarray(T0, dtype=np.float64).copy()
+    for radius in np.geomspace(coarse_radius, 2 * inlier_dist, iterations):
+        moved = source.points @ T[:3, :3].T + T[:3, 3]
+        found, d2 = target.tree.batch_nearest_neighbor_search(moved)
+        near = np.sqrt(np.asarray(d2, dtype=np.float64)) <= radius
+        if near.sum() < 3:
+            break
+        T = _yaw_step(moved[near], target.points[np.asarray(found)[near]]) @ T
+    fit, rmse = fit_share(T, source, target, inlier_dist, part)
+    return Fit(T, fit, rmse)
+
+
 def register(source: Prepared, target: Prepared, *, inlier_dist: float = 0.005, coarse_radius: float = 0.03,
-             refine: int = 3, yaw_steps: int = 12, starts: list[np.ndarray] | None = None) -> Fit:
+             refine: int = 3, yaw_steps: int = 12, starts: list[np.ndarray] | None = None, part: bool = False) -> Fit:
     """The rigid T with T @ source ~ target (see the module docstring). ``starts``: (4, 4) starting transforms to
-    use instead of the global search (e.g. a prediction to refine)."""
+    use instead of the global search (e.g. a prediction to refine); ``part``: the source is a part of the target's
+    scene, scored by its own points' inlier share alone (fit_share)."""
     if starts is None:
         starts = []
         for R in start_rotations(source, target, yaw_steps):
@@ -122,12 +163,12 @@ def register(source: Prepared, target: Prepared, *, inlier_dist: float = 0.005, 
     coarse = []
     for T0 in starts:
         T = _gicp(cs, ct, np.asarray(T0, dtype=np.float64), coarse_radius, 15)
-        coarse.append((fit_share(T, cs, ct, 2 * inlier_dist)[0], T))
+        coarse.append((fit_share(T, cs, ct, 2 * inlier_dist, part)[0], T))
     coarse.sort(key=lambda x: -x[0])
     best = None
     for _, T in coarse[:refine]:
         T = _gicp(source, target, T, 2 * inlier_dist, 30)
-        fit, rmse = fit_share(T, source, target, inlier_dist)
+        fit, rmse = fit_share(T, source, target, inlier_dist, part)
         if best is None or (fit, -rmse) > (best.fit, -best.rmse):
             best = Fit(T, fit, rmse)
     return best

@@ -195,6 +195,10 @@ class ImagineTaskEnv(BaseEnv):
     MODELS: str | None = None
     """the folder of ms_imagine/checkpoints with this task's shipped pick.pt / place.pt (its multi-task model; the
     direct-pose baseline's in MODELS + "_pose"); None: none shipped yet"""
+    PLACEMENT_VARIES: bool = False
+    """whether the placement's parts move from one episode to the next (a mug tree's branches): a policy that reuses
+    a demo's place then registers the part where the demo's object went, not the whole placement (eval's
+    --refine-contact auto)"""
     EXEC_CONFIG: ExecConfig = ExecConfig()
     """how the key-frames are executed (ms_imagine.execution), for the expert and every agent alike"""
 

@@ -142,6 +142,7 @@ def test_a_preplace_candidate_is_followed_by_the_place_candidate_that_continues_
     import numpy as np
     import sapien
 
+    from ms_imagine.execution.config import ExecConfig
     from ms_imagine.execution.executor import StageFailed
     from ms_imagine.execution.runner import Choices, _place_first_reachable
 
@@ -151,6 +152,7 @@ def test_a_preplace_candidate_is_followed_by_the_place_candidate_that_continues_
 
     class Executor:
         ran = None
+        cfg = ExecConfig()
 
         def place(self, preplace, place):
             pre, pl = preplace(), place()  # the executor resolves its callables
@@ -166,3 +168,12 @@ def test_a_preplace_candidate_is_followed_by_the_place_candidate_that_continues_
     _place_first_reachable(ex, Choices([pre_a, pre_b]), Choices([place_b, place_a]))
     assert ex.ran == (pre_b, place_b)
     assert np.allclose(ex.ran[1].q, half_turn)
+    # a first preplace that can be planned keeps the place ranked first, unless the task's execution says the place
+    # follows the preplace (cfg.place_follows_preplace): then the one that continues it
+    ex = Executor()
+    _place_first_reachable(ex, Choices([pre_b, pre_a]), Choices([place_a, place_b]))
+    assert ex.ran == (pre_b, place_a)
+    ex = Executor()
+    ex.cfg = ExecConfig(place_follows_preplace=True)
+    _place_first_reachable(ex, Choices([pre_b, pre_a]), Choices([place_a, place_b]))
+    assert ex.ran == (pre_b, place_b)

@@ -355,10 +355,18 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
         resolve(refine="none", refine_metric="chamfer")
     with pytest.raises(UsageError, match="--refine-average is for --refine demos"):
         resolve(checkpoint=str(own), refine="none", refine_average=True)
+    with pytest.raises(UsageError, match="--refine-contact is for --refine demos"):
+        resolve(refine="none", refine_contact="on")
+    # the contact registration is on by default where the task says its placement varies (the mug tree's branches)
+    assert resolve().refine_contact == "off" and resolve(refine_contact="on").refine_contact == "on"
+    assert ImaginePolicy.resolve(ImagineOptions(), "MugTree-v1").refine_contact == "on"
+    assert ImaginePolicy.resolve(ImagineOptions(refine="none"), "MugTree-v1").refine_contact == "off"
     # with --refine auto the refinement's options apply where it refines: so -e all takes them as -e ID does
     assert resolve(refine_average=True).refine_average and resolve(grasp_settle=True).grasp_settle
-    unrefined = ImaginePolicy.resolve(ImagineOptions(refine_average=True, grasp_settle=True), "PickPart-v1")
+    unrefined = ImaginePolicy.resolve(ImagineOptions(refine_average=True, grasp_settle=True, refine_contact="on"),
+                                      "PickPart-v1")
     assert unrefined.refine == "none" and not unrefined.refine_average and not unrefined.grasp_settle
+    assert unrefined.refine_contact == "off"
     with pytest.raises(UsageError, match="--grasp-settle is for --refine demos; this is --refine none"):
         resolve(refine="none", grasp_settle=True)
     with pytest.raises(UsageError, match="--grasp-settle is for a place planned from the first observation"):
@@ -490,3 +498,50 @@ def test_the_settling_of_a_demo_episode_goes_with_its_grasp_and_a_set_without_it
     unsettled = MatchPolicy(episode(0, False))
     assert MatchPolicyRun(unsettled, MatchOptions(grasp_settle=True)).warnings(env)  # the policy warns ...
     assert MatchPolicyRun(unsettled, MatchOptions()).warnings(env) == []  # ... only where it would settle
+
+
+def _tree(branches, n=8000, seed=0):
+    """A mug-tree-like placement: a post (d 2.5 x 30 cm) and capsule branches (d 1.2 cm, 9 cm out, 35 deg up) at the
+    given (root height m, azimuth deg), as an (n, 3) cloud; and each branch's point at 7.5 cm out along it."""
+    import trimesh
+
+    parts = [trimesh.creation.cylinder(0.0125, 0.30).apply_translation([0, 0, 0.15])]
+    holds = []
+    for z, az in branches:
+        d = Rotation.from_euler("ZY", [az, -35], degrees=True).apply([1.0, 0.0, 0.0])
+        R = trimesh.geometry.align_vectors([0, 0, 1], d)
+        parts.append(trimesh.creation.capsule(0.09, 0.006).apply_translation([0, 0, 0.045]).apply_transform(R)
+                     .apply_translation([0, 0, z]))
+        holds.append(np.array([0.0, 0.0, z]) + 0.075 * d)
+    pts, _ = trimesh.sample.sample_surface(trimesh.util.concatenate(parts), n, seed=seed)
+    return np.asarray(pts), holds
+
+
+def test_a_contact_registration_meets_the_branch_the_imagination_points_at():
+    """The demo hung the object on its tree's first branch; the observed tree (turned and moved) has four branches
+    at other heights and turns. The whole-tree registration puts the object where the demo's branch was, which no
+    branch of this tree is near; started near the imagined goal (1.5 cm off), the contact region's registration
+    puts it on the observed branch there."""
+    from ms_imagine.dataset import Sample
+    from ms_imagine.policy.match import MatchPolicy
+
+    demo_tree, demo_holds = _tree([(0.20, 0), (0.17, 120), (0.23, 240)])
+    obj = _l_shape(1500) * 0.5
+    obj -= obj.mean(0)  # so that the demo's goal puts its centroid on the hold
+    goal = _turn("z", 20, demo_holds[0] - obj.mean(0))
+    pab = np.concatenate([demo_tree, transform_points(goal, obj)])
+    W = _turn("z", 35, (0.3, -0.1, 0.0))
+    observed_tree, holds = _tree([(0.16, 10), (0.24, 100), (0.18, 190), (0.22, 280)], seed=1)
+    observed_tree = transform_points(W, observed_tree)
+    observed_obj = obj + [0.0, 0.3, 0.0]
+    want = transform_points(W, holds[1][None])[0]  # the demo's hold, on the observed tree's second branch
+    s = Sample(pa=demo_tree.astype(np.float32), pb=obj.astype(np.float32), Ta=np.eye(4, dtype=np.float32),
+               Tb=goal.astype(np.float32), pab=pab.astype(np.float32), kind="place", instruction="hang it")
+    policy = MatchPolicy([s])
+    whole = policy.predict_place(observed_tree, observed_obj, "hang it", np.eye(4))
+    assert min(np.linalg.norm(transform_points(whole.motion, observed_obj).mean(0) - transform_points(W, h[None])[0])
+               for h in holds) > 0.02  # the whole tree's fit leaves the object in the air
+    near = want + [0.01, -0.01, 0.005]
+    im = policy.predict_place(observed_tree, observed_obj, "hang it", np.eye(4), near=near)
+    placed = transform_points(im.motion, observed_obj).mean(0)
+    assert np.linalg.norm(placed - want) < 0.006, (placed, want)

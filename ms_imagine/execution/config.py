@@ -63,6 +63,11 @@ class ExecConfig:
     grasp_twins: bool = False
     """where a grasp's pre-pick or pick cannot be planned, try the same grasp turned 180 deg about its approach axis
     (the same parallel-jaw grasp; the wrist's joint range may allow only one), before the next candidate"""
+    place_follows_preplace: bool = False
+    """a policy's place candidate executed is the one that continues its preplace candidate executed (the nearest, by
+    distance plus 5 cm per radian), not the one it ranked first: the two are ranked each on its own, and a place from
+    another demo or sample than the preplace's turns the object on the way (a free spin about a stem); where the
+    first preplace cannot be planned, the place always follows the next"""
 
     # ---- the collision world
     collision_roles: tuple[str, ...] = ("a",)

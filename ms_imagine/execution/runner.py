@@ -105,11 +105,13 @@ def _follow_preplace(place: Choices, preplace: sapien.Pose) -> None:
 def _place_first_reachable(ex: KeyframeExecutor, preplace, place, chosen: Optional[dict] = None,
                            key: str = "preplace") -> None:
     """ex.place, trying the next preplace candidate while the preplace pose cannot be planned, each with the place
-    candidate that continues it (_follow_preplace). chosen[key]: the index of the preplace candidate planned, None
-    while none could be."""
+    candidate that continues it (_follow_preplace; the first too with cfg.place_follows_preplace). chosen[key]: the
+    index of the preplace candidate planned, None while none could be."""
     choices = preplace if isinstance(preplace, Choices) else None
     chosen = {} if chosen is None else chosen
     chosen[key] = None
+    if ex.cfg.place_follows_preplace and choices is not None and isinstance(place, Choices):
+        _follow_preplace(place, to_sapien(choices()))
     while True:
         try:
             ex.place(preplace, place)

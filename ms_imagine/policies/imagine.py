@@ -42,6 +42,10 @@ class ImagineOptions:
     refine_average: bool = False
     """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged
     frame); with --refine auto, on the tasks it refines (as --refine-metric and --grasp-settle)"""
+    refine_contact: Literal["auto", "on", "off"] = "auto"
+    """--refine demos: on: register each demo's placement by its contact region (its points near where its object
+    went), started where the imagination puts the object, not as a whole; auto: on for the tasks whose placement's
+    parts move between episodes (a mug tree's branches: the task's PLACEMENT_VARIES)"""
     shortlist: int = SHORTLIST
     """--refine demos: register only the K demos (of the key-frame's kind and text) whose clouds' shapes are nearest
     the observed ones (their distributions of point distances), so a decision costs K registrations however many
@@ -164,16 +168,23 @@ class ImaginePolicy(ModelPolicy):
                 raise UsageError(f"--refine demos needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{folder} has no {SHIPPED_DEMOS} beside its models")
             check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
+            if options.refine_contact == "auto":
+                from ms_imagine.tasks.registry import task_class
+
+                varies = getattr(task_class(env_id), "PLACEMENT_VARIES", False)
+                options = dataclasses.replace(options, refine_contact="on" if varies else "off")
         elif options.refine == "auto":  # the refinement's options apply where auto refines; here it does not
             options = dataclasses.replace(options, refine_metric="pose", refine_average=False, grasp_settle=False,
-                                          shortlist=SHORTLIST)
+                                          shortlist=SHORTLIST, refine_contact="off")
         else:
             for flag, given in (("--demos", demos is not None), ("--refine-metric", options.refine_metric != "pose"),
                                 ("--refine-average", options.refine_average),
+                                ("--refine-contact", options.refine_contact != "auto"),
                                 ("--shortlist", options.shortlist != SHORTLIST),
                                 ("--grasp-settle", options.grasp_settle)):
                 if given:
                     raise UsageError(f"{flag} is for --refine demos; this is --refine {refine}")
+            options = dataclasses.replace(options, refine_contact="off")
         if options.grasp_settle and options.reobserve:
             raise UsageError("--grasp-settle is for a place planned from the first observation; --reobserve sees the "
                              "object as held")
@@ -186,6 +197,7 @@ class ImaginePolicy(ModelPolicy):
     @classmethod
     def label(cls, options: ImagineOptions) -> str:
         parts = ["imagine"] + ([options.refine] if options.refine != "none" else [])
+        # (the shortlist and the contact registration, a task's own default, are in the JSON's options, not here)
         parts += [name for name, on in (("chamfer", options.refine_metric != "pose"),
                                         ("average", options.refine_average), ("settle", options.grasp_settle),
                                         ("reobserve", options.reobserve)) if on]
@@ -206,7 +218,7 @@ class ImaginePolicy(ModelPolicy):
         demos = demo_policy("--demos", options.demos) if options.refine == "demos" else None
         model = load_policy(options.checkpoint, seed, options.flow_steps, options.refine, "imagine", required=False,
                             demos=demos, refine_metric=options.refine_metric, refine_average=options.refine_average,
-                            shortlist=options.shortlist)
+                            shortlist=options.shortlist, refine_contact=options.refine_contact == "on")
         return cls(model, options)
 
     def demo_count(self, env_id: str) -> Optional[int]:

@@ -73,7 +73,7 @@ def model_folders(checkpoint: Optional[str], env_ids: list[str], policy: str) ->
 
 def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine: str = "none",
                 policy: str = "imagine", required: bool = True, demos=None, refine_metric: str = "pose",
-                refine_average: bool = False, shortlist: Optional[int] = None):
+                refine_average: bool = False, shortlist: Optional[int] = None, refine_contact: bool = False):
     """The pick + place Policy of a checkpoint folder (not `required`: whichever of the two it holds); an unreadable
     or mismatched checkpoint, or models of another --policy, is a UsageError. refine "demos": the Policy snapped to
     the MatchPolicy ``demos`` (ms_imagine.policy.demo_refine)."""
@@ -98,7 +98,8 @@ def load_policy(checkpoint: str | Path, seed: int, steps: Optional[int], refine:
     if refine == "demos":
         from ms_imagine.policy.demo_refine import DemoRefinedPolicy
 
-        return DemoRefinedPolicy(loaded, demos, metric=refine_metric, average=refine_average, shortlist=shortlist)
+        return DemoRefinedPolicy(loaded, demos, metric=refine_metric, average=refine_average, shortlist=shortlist,
+                                 contact=refine_contact)
     return loaded
 
 

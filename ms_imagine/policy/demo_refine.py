@@ -17,6 +17,12 @@ With ``average`` a place key-frame is not one demo's but the mean of those that 
 moved objects within ``AGREE`` m of it, by ``metric``): each demo's registration of the object's small first-frame
 cloud errs on its own by about a degree (the charger), so the object's points moved by each agreeing demo are
 averaged and the motion is the rigid fit onto that mean (an averaged frame). extra["averaged"] counts them.
+
+With ``contact`` each demo's placement is registered by its contact region (the placement's points near where its
+object went) into the observed placement, started where the imagination puts the object (MatchPolicy's ``near``),
+instead of as a whole: where the placement's parts move from one episode to the next (a mug tree's branches: their
+number, heights and turns), the whole-cloud fit lines up the trunk and puts the demo's branch where the observed tree
+has none, while the imagination knows roughly where a branch is.
 """
 
 from __future__ import annotations
@@ -58,13 +64,13 @@ class DemoRefinedPolicy:
     """An Imagination Policy whose key-frames are snapped to the demos' (see the module docstring)."""
 
     def __init__(self, policy: Policy, demos: MatchPolicy, *, fit_margin: float = 0.15, metric: str = "pose",
-                 average: bool = False, shortlist: int | None = None) -> None:
+                 average: bool = False, shortlist: int | None = None, contact: bool = False) -> None:
         if not 0.0 <= fit_margin <= 1.0:
             raise ValueError(f"fit_margin={fit_margin}: must be in [0, 1]")
         if metric not in METRICS:
             raise ValueError(f"metric={metric!r}: must be one of {', '.join(METRICS)}")
         self.policy, self.demos, self.fit_margin, self.metric = policy, demos, fit_margin, metric
-        self.average, self.shortlist = average, shortlist
+        self.average, self.shortlist, self.contact = average, shortlist, contact
         self.info = policy.info
         self.tcp_in_gripper = demos.tcp_in_gripper  # the returned poses are the demos' grasps
         self._gripper = None if policy.gripper is None else _subsample(policy.gripper["points"])
@@ -110,9 +116,11 @@ class DemoRefinedPolicy:
         imagined = self.policy.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage, steps=steps,
                                              candidates=candidates)
         t0 = time.perf_counter()
-        pool = self._pool(self.demos.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage,
-                                                   candidates=len(self.demos.demos), shortlist=self.shortlist))
         xyz = _subsample(P_b)
+        near = transform_points(imagined.motion, xyz).mean(0) if self.contact else None
+        pool = self._pool(self.demos.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage,
+                                                   candidates=len(self.demos.demos), shortlist=self.shortlist,
+                                                   near=near))
 
         def distance(d: Imagination) -> float:
             return _distance(self.metric, d.motion, imagined.motion, xyz)

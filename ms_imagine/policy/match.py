@@ -34,13 +34,16 @@ import numpy as np
 from ms_imagine.dataset import (Sample, conditioning_text, episodes_per_env, grasp_settling, read_training_set,
                                 tcp_in_gripper_attr)
 from ms_imagine.geometry import distance_histogram, invert_transform, pick_action, place_action, transform_points
-from ms_imagine.point_registration import Fit, Prepared, prepare, register, register_parts
+from ms_imagine.point_registration import (Fit, Prepared, prepare, register, register_parts, register_yaw,
+                                          yaw_rotations)
 
 from .colours import colour_mask, named_colour
 
 from .policy import Imagination
 
-__all__ = ["MatchPolicy"]
+__all__ = ["MatchPolicy", "CONTACT_RADIUS"]
+
+CONTACT_RADIUS = 0.015  # m: a demo placement's points this near its object at a place goal are where they touch
 
 
 @dataclass
@@ -50,6 +53,19 @@ class _Demo:
     key_a: str  # content hashes of the demo's clouds: an episode's key-frames share its first-frame clouds
     key_b: str
     settle: np.ndarray | None  # how the demo's grasp settled in the hand (dataset.grasp_settling)
+
+
+def _goal_points(sample: Sample) -> np.ndarray:
+    """(n, 3) a place or preplace sample's object points where its demo put them (its first-frame world)."""
+    motion = place_action(sample.Ta.astype(np.float64), sample.Tb.astype(np.float64))
+    return transform_points(motion, sample.pb[:, :3].astype(np.float64))
+
+
+def _within(reference: np.ndarray, points: np.ndarray, radius: float) -> np.ndarray:
+    """(len(points),) bool: which of ``points`` lie within ``radius`` of any of ``reference``."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(reference).query(points, distance_upper_bound=radius)[0] <= radius
 
 
 def _key(cloud) -> str:
@@ -76,6 +92,7 @@ class MatchPolicy:
         self._fits: dict[tuple, Fit] = {}  # (demo cloud, observed cloud[, colours]) -> registration
         self._parts: dict[tuple[str, str], Prepared | None] = {}  # (cloud, colour) -> its points of that colour
         self._shapes: dict[str, np.ndarray] = {}  # cloud -> its distance histogram
+        self._contacts: dict[str, Prepared | None] = {}  # a demo's placement cloud -> its contact region
 
     @classmethod
     def from_training_set(cls, path: str | os.PathLike, **kw) -> "MatchPolicy":
@@ -191,6 +208,63 @@ class MatchPolicy:
                 inlier_dist=self.inlier_dist)
         return self._fits[key]
 
+    def _contact_region(self, key_a: str) -> tuple[Prepared, np.ndarray] | None:
+        """The demo placement's points within CONTACT_RADIUS of its object at the goal of any of its episode's place
+        and preplace key-frames (they share the cloud), prepared, and those goal points; None where fewer than 10."""
+        if key_a not in self._contacts:
+            own = [d.sample for d in self.demos if d.key_a == key_a and d.sample.kind in ("preplace", "place")]
+            pa = own[0].pa[:, :3].astype(np.float64)
+            goal = np.concatenate([_goal_points(s) for s in own])
+            near = _within(goal, pa, CONTACT_RADIUS)
+            self._contacts[key_a] = (prepare(pa[near], self.voxel), goal) if near.sum() >= 10 else None
+        return self._contacts[key_a]
+
+    _NEAR_YAWS = 12  # turns about the vertical tried at the local fit's start
+
+    def _contact_fit(self, demo: _Demo, observed_key: str, whole: Fit, near: np.ndarray) -> Fit:
+        """The demo's contact region (_contact_region) registered into the observed placement cloud in a turn about
+        the vertical and a translation (register_yaw: both placements stand on the table, and a contact part such as a
+        branch is symmetric about its own axis), started with the demo's goal at ``near`` (where the object is to go,
+        e.g. the imagination's goal) under the whole-cloud fit's yaw turned by each of _NEAR_YAWS, and from the whole
+        fit's yaw and place: a placement whose parts move from episode to episode (a mug tree's branches) is then met
+        where the object goes, not where the rest of it lies. A fit scores the smaller of the region's inlier share
+        and the share of the observed points near the moved goal that the moved region covers, so a region that
+        slides along a part (a branch) off its end loses. ``whole`` where the region is too small to register. An
+        episode's region is registered once per observed cloud, from the first key-frame's ``near`` (its preplace's),
+        so the preplace and the place of one demo carry one registration and continue each other as in the demo."""
+        key = (demo.key_a, observed_key, "contact")
+        if key not in self._fits:
+            self._fits[key] = self._register_contact(demo, observed_key, whole, near)
+        return self._fits[key]
+
+    def _register_contact(self, demo: _Demo, observed_key: str, whole: Fit, near: np.ndarray) -> Fit:
+        contact = self._contact_region(demo.key_a)
+        if contact is None:
+            return whole
+        region, goal = contact
+        observed = self._observed[observed_key]
+        centre = _goal_points(demo.sample).mean(0)
+        R = whole.T[:3, :3]
+        (level,) = yaw_rotations(1, np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1]))
+        first = np.eye(4)
+        first[:3, :3], first[:3, 3] = level, whole.T[:3, 3] + (R - level) @ centre  # the whole fit's goal, levelled
+        starts = [first]
+        for turn in yaw_rotations(self._NEAR_YAWS):
+            T = np.eye(4)
+            T[:3, :3] = turn @ level
+            T[:3, 3] = np.asarray(near, dtype=np.float64) - T[:3, :3] @ centre
+            starts.append(T)
+        best, best_score = whole, None
+        for T0 in starts:
+            fit = register_yaw(region, observed, T0, inlier_dist=self.inlier_dist, part=True)
+            touched = observed.points[_within(transform_points(fit.T, goal), observed.points, CONTACT_RADIUS)]
+            covered = _within(transform_points(fit.T, region.points), touched, self.inlier_dist).mean() \
+                if len(touched) else 0.0
+            score = (min(fit.fit, float(covered)), -fit.rmse)
+            if best_score is None or score > best_score:
+                best, best_score = Fit(fit.T, score[0], fit.rmse), score
+        return best
+
     @staticmethod
     def _ranked(ims: list[Imagination], candidates: int) -> Imagination:
         ims = sorted(ims, key=lambda im: -im.extra["fit"])[:candidates]
@@ -224,9 +298,12 @@ class MatchPolicy:
         return best
 
     def predict_place(self, P_a, P_b, instruction: str, current_tcp_pose, *, stage: str = "place",
-                      steps: int | None = None, candidates: int = 1, shortlist: int | None = None) -> Imagination:
+                      steps: int | None = None, candidates: int = 1, shortlist: int | None = None,
+                      near: np.ndarray | None = None) -> Imagination:
         """World TCP pose (4, 4) that puts the held object P_b where the best-registered demo put it relative to the
-        placement P_a; current_tcp_pose: the TCP pose holding the object as P_b shows it."""
+        placement P_a; current_tcp_pose: the TCP pose holding the object as P_b shows it. ``near`` (3,): a world
+        point near which the object's centroid is to go; each demo's placement is then registered by its contact
+        region there (_contact_fit), not as a whole."""
         if stage not in ("place", "preplace"):
             raise ValueError(f"stage={stage!r}: must be 'place' or 'preplace'")
         if candidates < 1:
@@ -240,6 +317,8 @@ class MatchPolicy:
         for demo in self._shortlisted(self._candidates(stage, text), shortlist, (obs_b, pb), (obs_a, pa)):
             s = demo.sample
             fa, fb = self._placement_fit(demo, obs_a, pa, instruction), self._fit(demo.key_b, s.pb, obs_b)
+            if near is not None:
+                fa = self._contact_fit(demo, obs_a, fa, near)
             T_a = s.Ta.astype(np.float64) @ invert_transform(fa.T)
             T_b = s.Tb.astype(np.float64) @ invert_transform(fb.T)
             motion = place_action(T_a, T_b)
