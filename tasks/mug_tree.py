@@ -108,9 +108,10 @@ class MugTreeEnv(RealRobotTaskEnv):
     PAPER = {"imagine": {10: 80.0}, "stages": {"pick": 100.0, "place": 80.0}}  # place: of the picks
     MODELS = "real_robot"
     PLACEMENT_VARIES = True  # 3-6 branches at random heights and turns
-    # the released mug swings on the branch: hold, then wait (at most 60 more steps) until it rests
+    # the released mug swings on the branch: hold, then wait (at most 60 more steps) until it rests; the place
+    # threads the handle along the branch its preplace lines up with
     EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, hold_steps=40, rest_max_steps=60,
-                                      rest_speed=(_REST_LIN, _REST_ANG))
+                                      rest_speed=(_REST_LIN, _REST_ANG), place_follows_preplace=True)
 
     INSTRUCTIONS = (
         "hang the mug on the mug tree",

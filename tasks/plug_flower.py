@@ -3,6 +3,7 @@ Plug-Flower task). The workspace, cameras and robot are those of the real-robot 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -74,6 +75,8 @@ class PlugFlowerEnv(RealRobotTaskEnv):
     PAPER_ORDER = 8
     PAPER = {"imagine": {10: 93.3}, "stages": {"pick": 100.0, "place": 93.3}}  # place: of the picks
     MODELS = "real_robot"
+    # the flower's spin about its stem is free: the place lowering it must keep the spin its preplace has
+    EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, place_follows_preplace=True)
 
     INSTRUCTIONS = (
         "plug the flower into the mug",

@@ -64,7 +64,7 @@ class RealRobotTaskEnv(ImagineTaskEnv):
     CAMERA_UIDS = tuple(_CAMERAS)
     # the grasped object's own collision mesh on the hand (its bounding box would fill the handle opening that a
     # branch has to enter); a grasp the wrist cannot reach is tried as its 180-degree twin
-    EXEC_CONFIG = ExecConfig(attach="mesh", grasp_twins=True, place_follows_preplace=True)
+    EXEC_CONFIG = ExecConfig(attach="mesh", grasp_twins=True)
 
     def _camera_configs(self) -> list[CameraConfig]:
         s = self.camera_size
