@@ -19,7 +19,10 @@ pose cannot be planned. With ``shortlist=K`` only the K demos whose clouds have 
 observed ones (ms_imagine.geometry.distance_histogram, compared in L1; a place: P_a's and P_b's summed) are
 registered, so a decision costs K registrations however many demos there are. A grasp also carries ``extra["settle"]``: how the demo's object settled in its hand as the
 fingers closed (ms_imagine.dataset.grasp_settling; None where the demo did not record it), which an agent planning
-its place from clouds observed before the grasp applies to the place (eval.agents).
+its place from clouds observed before the grasp applies to the place (eval.agents). Given ``near``, a world point
+where the object is to go (the imagination's goal, ms_imagine.policy.demo_refine), a place registers each demo's
+contact region (its placement points within CONTACT_RADIUS of where its object went) there instead of the whole
+placement: for placements whose parts move between episodes (a mug tree's branches).
 """
 
 from __future__ import annotations
@@ -92,7 +95,7 @@ class MatchPolicy:
         self._fits: dict[tuple, Fit] = {}  # (demo cloud, observed cloud[, colours]) -> registration
         self._parts: dict[tuple[str, str], Prepared | None] = {}  # (cloud, colour) -> its points of that colour
         self._shapes: dict[str, np.ndarray] = {}  # cloud -> its distance histogram
-        self._contacts: dict[str, Prepared | None] = {}  # a demo's placement cloud -> its contact region
+        self._contacts: dict[str, tuple | None] = {}  # a demo's placement cloud -> its contact region (_contact_region)
 
     @classmethod
     def from_training_set(cls, path: str | os.PathLike, **kw) -> "MatchPolicy":
