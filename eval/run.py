@@ -253,7 +253,7 @@ def _binomial_se(p: float, n: int) -> float:
 def episode_std_err(episodes: list[dict]) -> float:
     """The binomial standard error over the distinct episodes (seeds) of a task's result: the runs of an evaluation
     replay the same seeds, so the spread over runs hides how much another set of episodes would differ."""
-    seeds = {e["seed"] for e in episodes}
+    seeds = {e.get("seed", id(e)) for e in episodes}  # (an episode without a recorded seed counts as its own)
     if not seeds:
         return 0.0
     return _binomial_se(float(np.mean([e["success_once"] for e in episodes])), len(seeds))

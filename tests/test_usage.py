@@ -263,7 +263,7 @@ def test_report_turns_evaluation_jsons_into_markdown(tmp_path):
     task = dict(env_id="PhoneOnBase-v1", policy="expert", episodes=eps, success_once=0.5, std_err=0.35,
                 success_at_end=0.5, episode_len=250.0)
     table = markdown_table(dict(policy="expert", tasks=[task, {**task, "env_id": "StackWine-v1"}]))
-    assert "| phone-on-base | 1/2 | 50.0 +- 35.0 | 50.0 | 250 | 3.0 | preplace 1 | 98.67 |" in table
+    assert "| phone-on-base | 1/2 | 50.0 +- 35.0 | 35.4 | 50.0 | 250 | 3.0 | preplace 1 | 98.67 |" in table
     assert "| stack-wine |" in table and "| mean | | 50.0 |" in table
     path = tmp_path / "r.json"
     path.write_text(json.dumps(task))
