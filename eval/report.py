@@ -228,7 +228,8 @@ def _failure_cause(ep: dict) -> str:
 
 
 def _median_gap(episodes: list[dict], key: str) -> str:
-    """The median (mm / deg) over the episodes of their first record of ``key`` (preplace_error, grasp_shift)."""
+    """The (upper) median mm / deg over the episodes of their first record of ``key`` (preplace_error,
+    grasp_shift), each on its own."""
     gaps = [next(iter(e[key].values())) for e in episodes if e.get(key)]
     if not gaps:
         return "-"
@@ -249,9 +250,9 @@ def causes_table(data: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for t in data["tasks"] if "tasks" in data else [data]:
         eps = t["episodes"]
-        failed = [e for e in eps if not e["success_once"]]
-        causes = Counter(_failure_cause(e) for e in failed)
-        missed = [e for e in failed if _failure_cause(e) == "executed"]
+        ended = [(e, _failure_cause(e)) for e in eps if not e["success_once"]]
+        failed, causes = [e for e, _ in ended], Counter(c for _, c in ended)
+        missed = [e for e, c in ended if c == "executed"]
         won = [e for e in eps if e["success_once"]]
         lines.append(f"| {short_name(t['env_id'])} | {len(failed)}/{len(eps)} | "
                      f"{causes['pick']} / {causes['preplace']} / {causes['place']} | {causes['dropped']} | "

@@ -121,11 +121,9 @@ def _yaw_step(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     ``dst`` in least squares (the 2-D Procrustes solution in xy; z by the mean offset)."""
     cs, cd = src.mean(0), dst.mean(0)
     a, b = src[:, :2] - cs[:2], dst[:, :2] - cd[:2]
-    angle = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a * b).sum())
-    c, s = np.cos(angle), np.sin(angle)
+    (R,) = yaw_rotations(1, np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a * b).sum()))
     T = np.eye(4)
-    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-    T[:3, 3] = cd - T[:3, :3] @ cs
+    T[:3, :3], T[:3, 3] = R, cd - R @ cs
     return T
 
 
@@ -148,10 +146,9 @@ def register_yaw(source: Prepared, target: Prepared, T0: np.ndarray, *, inlier_d
 
 
 def register(source: Prepared, target: Prepared, *, inlier_dist: float = 0.005, coarse_radius: float = 0.03,
-             refine: int = 3, yaw_steps: int = 12, starts: list[np.ndarray] | None = None, part: bool = False) -> Fit:
+             refine: int = 3, yaw_steps: int = 12, starts: list[np.ndarray] | None = None) -> Fit:
     """The rigid T with T @ source ~ target (see the module docstring). ``starts``: (4, 4) starting transforms to
-    use instead of the global search (e.g. a prediction to refine); ``part``: the source is a part of the target's
-    scene, scored by its own points' inlier share alone (fit_share)."""
+    use instead of the global search (e.g. a prediction to refine)."""
     if starts is None:
         starts = []
         for R in start_rotations(source, target, yaw_steps):
@@ -163,12 +160,12 @@ def register(source: Prepared, target: Prepared, *, inlier_dist: float = 0.005, 
     coarse = []
     for T0 in starts:
         T = _gicp(cs, ct, np.asarray(T0, dtype=np.float64), coarse_radius, 15)
-        coarse.append((fit_share(T, cs, ct, 2 * inlier_dist, part)[0], T))
+        coarse.append((fit_share(T, cs, ct, 2 * inlier_dist)[0], T))
     coarse.sort(key=lambda x: -x[0])
     best = None
     for _, T in coarse[:refine]:
         T = _gicp(source, target, T, 2 * inlier_dist, 30)
-        fit, rmse = fit_share(T, source, target, inlier_dist, part)
+        fit, rmse = fit_share(T, source, target, inlier_dist)
         if best is None or (fit, -rmse) > (best.fit, -best.rmse):
             best = Fit(T, fit, rmse)
     return best
