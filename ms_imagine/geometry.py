@@ -198,6 +198,9 @@ def matrix_to_pose(T):
     T = T.detach().cpu().numpy() if isinstance(T, torch.Tensor) else np.asarray(T)
     if T.ndim == 3:
         return [matrix_to_pose(Ti) for Ti in T]
+    det = float(np.linalg.det(T[:3, :3].astype(np.float64)))
+    if det < 0.5:  # a mirror image has no pose; its "quaternion" would be some unrelated rotation
+        raise ValueError(f"matrix_to_pose: the 3x3 block is not a rotation (det {det:.3f})")
     q = matrix_to_quat(T[:3, :3].astype(np.float64))
     return sapien.Pose(p=T[:3, 3].astype(np.float32), q=q.astype(np.float32))
 

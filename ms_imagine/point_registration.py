@@ -27,7 +27,7 @@ __all__ = ["Prepared", "Fit", "prepare", "register", "register_parts", "register
 @dataclass(frozen=True)
 class Prepared:
     """A cloud ready to register: the downsampled points (float64), small_gicp's cloud (with covariances) and KdTree,
-    the centroid, the PCA axes (columns, largest variance first), and the same at twice the voxel size for the
+    the centroid, the PCA axes (columns, largest variance first, right-handed), and the same at twice the voxel size for the
     global search."""
 
     points: np.ndarray
@@ -59,7 +59,9 @@ def prepare(points: np.ndarray, voxel: float = 0.004, coarse: bool = True) -> Pr
     pts = np.asarray(cloud.points())[:, :3].copy()
     c = pts.mean(0)
     _, v = np.linalg.eigh(np.cov((pts - c).T))
-    return Prepared(pts, cloud, tree, c, v[:, ::-1], prepare(xyz, 2 * voxel, coarse=False) if coarse else None)
+    axes = v[:, ::-1].copy()
+    axes[:, 2] *= np.sign(np.linalg.det(axes))  # a right-handed frame: the starts built from two must be rotations
+    return Prepared(pts, cloud, tree, c, axes, prepare(xyz, 2 * voxel, coarse=False) if coarse else None)
 
 
 def _proper_signed_permutations() -> list[np.ndarray]:

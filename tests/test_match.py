@@ -37,6 +37,45 @@ def test_registration_recovers_a_rigid_motion_of_a_subsampled_noisy_copy(seed):
     assert fit.fit > 0.9 and np.linalg.det(fit.T[:3, :3]) == pytest.approx(1.0)
 
 
+def _flower(n: int = 3000) -> np.ndarray:
+    """A stem with a ball at one end and a pair of leaves: a mirror image of it is itself."""
+    import trimesh
+
+    parts = [trimesh.creation.capsule(0.2, 0.004).apply_translation([0, 0, 0.1]),
+             trimesh.creation.icosphere(radius=0.035).apply_translation([0, 0, 0.22]),
+             trimesh.creation.box(extents=[0.003, 0.06, 0.016]).apply_translation([0, 0, 0.09])]
+    pts, _ = trimesh.sample.sample_surface(trimesh.util.concatenate(parts), n, seed=3)
+    return np.asarray(pts)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_mirror_symmetric_object_is_registered_by_a_rotation_not_by_its_mirror_image(seed):
+    """A reflection fits a mirror-symmetric object as well as the rotation does, so a start that is a reflection (two
+    PCA frames of opposite handedness) ends as one, and the key-frame built from it is no pose: every start and every
+    fit must be a rotation, and the stem must point the right way."""
+    from ms_imagine.point_registration import start_rotations
+
+    pts = _flower()
+    R, t = Rotation.random(random_state=seed).as_matrix(), np.random.default_rng(seed).normal(0, 0.1, 3)
+    source, target = prepare(pts), prepare(pts @ R.T + t)
+    assert np.linalg.det(source.axes) == pytest.approx(1.0) and np.linalg.det(target.axes) == pytest.approx(1.0)
+    assert all(np.linalg.det(S) == pytest.approx(1.0) for S in start_rotations(source, target))
+    fit = register(source, target)
+    assert np.linalg.det(fit.T[:3, :3]) == pytest.approx(1.0)
+    stem = np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(np.clip((fit.T[:3, :3] @ stem) @ (R @ stem), -1, 1))) < 2.0
+    assert fit.fit > 0.9
+
+
+def test_a_mirror_image_has_no_pose():
+    from ms_imagine.geometry import matrix_to_pose
+
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match="not a rotation"):
+        matrix_to_pose(mirror)
+    assert np.allclose(matrix_to_pose(np.eye(4)).q, [1, 0, 0, 0])
+
+
 def test_registration_of_a_different_shape_fits_poorly():
     import trimesh
 
