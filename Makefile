@@ -7,14 +7,15 @@ CLI := .venv/bin/ms-imagine
 setup:
 	@bash setup.sh
 
-# -n auto: one pytest worker per CPU core (pytest-xdist); the simulation tests are single-threaded
+# -n auto: one pytest worker per CPU core (pytest-xdist); the simulation tests are single-threaded;
+# --durations: the slowest tests are listed, so the suite's time budget can be kept
 test: setup
-	$(PY) -m pytest -n auto
+	$(PY) -m pytest -n auto --durations=25
 
 quickstart: setup
 	$(CLI) quickstart
 
-# make bench [SECTIONS="experts match poses frames shipped pickpart flow-steps demo-table pose-table place-long step-profile rest-data rest-train rest-table rest-demos rest-refine confirm reproduce ema throughput demo-scaling demo-refine demo-refine-precise report"]
+# make bench [SECTIONS="experts match poses frames shipped pickpart flow-steps demo-table pose-table place-long step-profile rest-data rest-train rest-table rest-demos rest-refine confirm reproduce ema throughput demo-scaling demo-refine demo-refine-proxy demo-refine-precise report"]
 # (default: experts match poses shipped pickpart flow-steps step-profile report; .ci/bench says what each one runs)
 bench: setup
 	bash .ci/bench $(SECTIONS)
