@@ -27,8 +27,8 @@ __all__ = ["Prepared", "Fit", "prepare", "register", "register_parts", "register
 @dataclass(frozen=True)
 class Prepared:
     """A cloud ready to register: the downsampled points (float64), small_gicp's cloud (with covariances) and KdTree,
-    the centroid, the PCA axes (columns, largest variance first, right-handed), and the same at twice the voxel size for the
-    global search."""
+    the centroid, the PCA axes (columns, largest variance first, right-handed), and the same at twice the voxel size
+    for the global search."""
 
     points: np.ndarray
     cloud: object
