@@ -246,8 +246,11 @@ def evaluate(policy, observations, args: Args, gripper_points: torch.Tensor, gri
             m = models[kind]
             g = torch.Generator().manual_seed(noise_seed)  # the same downsampling / noise stream for both rows
             vs = m.cfg.voxel_size
-            pa_c, ia, c_a, fr_a = preprocess_cloud(pa, m.cfg.num_points, vs, rotation=R_a, generator=g, with_frame=True)
-            pb_c, _, _, fr_b = preprocess_cloud(pb, m.cfg.num_points, vs, rotation=R_b, generator=g, with_frame=True)
+            tf = m.frame_templates
+            pa_c, ia, c_a, fr_a = preprocess_cloud(pa, m.cfg.num_points, vs, rotation=R_a, generator=g, with_frame=True,
+                                                   frame_of=tf.frame_of("pa", ob.instruction) if tf else None)
+            pb_c, _, _, fr_b = preprocess_cloud(pb, m.cfg.num_points, vs, rotation=R_b, generator=g, with_frame=True,
+                                                frame_of=tf.frame_of("pb", ob.instruction) if tf else None)
             dev = policy.device
             kw = dict(a_hold=hold[ia][None].to(dev, torch.float32)) if kind == "pick" else {}
             out = m.sample(pa_c[None].to(dev), pb_c[None].to(dev), [text], steps=args.flow_steps, generator=g,

@@ -233,12 +233,13 @@ def dense_frame(xyz: torch.Tensor) -> torch.Tensor:
 
 def preprocess_cloud(points: torch.Tensor | np.ndarray, num_points: int, voxel_size: float = 0.004,
                      rotation: torch.Tensor | None = None, generator: torch.Generator | None = None,
-                     with_frame: bool = False, draws: int | None = None):
+                     with_frame: bool = False, draws: int | None = None, frame_of=None):
     """Centre, optionally rotate, voxel-downsample and resample one cloud.
 
     points (n, C) with xyz first -> (cloud (num_points, C) float32: xyz centred (then rotated), other columns as
     given; idx (num_points,) long: the rows of `points` used; centroid (3,) float64 of the input xyz), plus, with
-    with_frame, the (3, 3) `dense_frame` of the voxelised cloud.  draws=K: K independent resamplings of the one
+    with_frame, the (3, 3) `dense_frame` of the voxelised cloud (frame_of: a function of its centred (m, 3) xyz
+    that computes the frame instead, e.g. a FrameTemplates' frame).  draws=K: K independent resamplings of the one
     voxelised cloud, cloud (K, num_points, C) and idx (K, num_points) (the voxel grid and the frame are computed
     once).
     """
@@ -253,7 +254,7 @@ def preprocess_cloud(points: torch.Tensor | np.ndarray, num_points: int, voxel_s
     aug = torch.cat([xyz, p[:, 3:], idx], dim=1)
     if voxel_size and voxel_size > 0:
         aug = voxel_downsample(aug, voxel_size)
-    frame = dense_frame(aug[:, :3]) if with_frame else None
+    frame = (frame_of or dense_frame)(aug[:, :3]) if with_frame else None
     if draws is None:
         aug = resample(aug, num_points, generator=generator)
     else:
@@ -276,7 +277,8 @@ class ImagineDataset(Dataset):
     def __init__(self, paths: str | os.PathLike | Sequence[str | os.PathLike], kind: str, num_points: int,
                  voxel_size: float = 0.004, augment: bool = True, center_place_target: bool = True,
                  sample_kinds: Sequence[str] | None = None, rotate_a: bool = True, keep_min: float = 1.0,
-                 place_frame: str = "world", frame_flips: bool = False, placement_pca: bool = True) -> None:
+                 place_frame: str = "world", frame_flips: bool = False, placement_pca: bool = True,
+                 templates=None) -> None:
         """sample_kinds: the sample kinds to use (default KIND_GROUPS[kind]); e.g. kind "place" with ("pick",) is a
         pair-generation model of the pick samples (the pick-part ablation's "place" row).  keep_min < 1 (with
         augment): each draw keeps a uniform fraction in [keep_min, 1] of the voxelised points (random downsampling;
@@ -285,7 +287,9 @@ class ImagineDataset(Dataset):
         (ImagineConfig.place_frame); center_place_target is then moot.  placement_pca False: the target stays in
         the drawn P_a's centred, rotated coordinates, for a model that puts it in a frame it learns (encoder_frame
         "vn").  frame_flips (with augment): each draw's frames get a random proper sign flip
-        (ImagineConfig.frame_flips)."""
+        (ImagineConfig.frame_flips).  templates (a FrameTemplates): each cloud's frame is its registration to its
+        task's template (ImagineConfig.frame_source "template"), computed once on the unrotated cloud and turned
+        with the draw's rotation."""
         if place_frame not in ("world", "placement"):
             raise ValueError(f"place_frame={place_frame!r}: must be 'world' or 'placement'")
         if not 0.0 < keep_min <= 1.0:
@@ -311,6 +315,8 @@ class ImagineDataset(Dataset):
         self.place_frame = place_frame if kind == "place" else "world"
         self.placement_pca = placement_pca
         self.frame_flips = frame_flips
+        self.templates = templates
+        self._template_frames: dict[tuple[int, str], torch.Tensor] = {}
         self.samples: list[Sample] = []
         self.file_attrs: dict[str, dict] = {}
         for p in self.paths:
@@ -378,10 +384,22 @@ class ImagineDataset(Dataset):
         rows = voxel_rows[resample(torch.arange(voxel_rows.shape[0])[:, None], self.num_points)[:, 0]]
         p = cloud[rows]
         xyz = (p[:, :3] - c) @ rotation.T
-        frame = dense_frame((cloud[voxel_rows, :3] - c) @ rotation.T)
+        if self.templates is not None and part in self.templates.clouds:
+            frame = rotation.float() @ self.template_frame(i, part)
+        else:
+            frame = dense_frame((cloud[voxel_rows, :3] - c) @ rotation.T)
         if self.augment and self.frame_flips:
             frame = flipped(frame, int(torch.randint(4, ())))
         return torch.cat([xyz, p[:, 3:]], 1).float(), rows, frame
+
+    def template_frame(self, i: int, part: str) -> torch.Tensor:
+        """The (3, 3) template frame of sample i's unrotated cloud `part` (all its voxelised points), computed once."""
+        key = (i, part)
+        if key not in self._template_frames:
+            s = self.samples[i]
+            cloud = torch.from_numpy(getattr(s, part)[:, :3]).double()[self._rows(i, part)]
+            self._template_frames[key] = self.templates.frame(cloud - cloud.mean(0), part, s.instruction)
+        return self._template_frames[key]
 
     def gripper(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Pick sets: (pa (n, 6), pab[:n] (n, 3)) of the first sample: the canonical gripper cloud and its held

@@ -4,7 +4,8 @@ Layout (tensors and primitive containers only):
     format "ms-imagine-policy", version, kind ("pick" | "place"), config (ImagineConfig.to_dict()),
     model (state_dict), step, data_summary (files, env ids, instructions, sample counts),
     gripper (pick only: {"points": (n, 6), "hold": (n, 3)} the canonical gripper cloud and its held positions),
-    tcp_in_gripper ((4, 4) the TCP pose in the canonical gripper frame), and for resuming: optimizer, rng, extra.
+    tcp_in_gripper ((4, 4) the TCP pose in the canonical gripper frame), templates (config frame_source "template":
+    FrameTemplates.to_dict(), the clouds the frames are registered to), and for resuming: optimizer, rng, extra.
 Writes are atomic (temporary file, then os.replace).
 """
 
@@ -37,7 +38,7 @@ def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
 
 def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, *, step: int, data_summary: dict,
                     gripper: dict | None = None, tcp_in_gripper: torch.Tensor | None = None,
-                    optimizer: torch.optim.Optimizer | None = None, rng: dict | None = None,
+                    templates: dict | None = None, optimizer: torch.optim.Optimizer | None = None, rng: dict | None = None,
                     extra: dict | None = None) -> Path:
     """Atomically write a checkpoint of `model` (an ImaginationModel or a PoseModel, or DDP around one)."""
     m = _unwrap(model)
@@ -54,6 +55,7 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, *, step: in
         "gripper": gripper,
         "tcp_in_gripper": (torch.eye(4, dtype=torch.float64) if tcp_in_gripper is None
                            else torch.as_tensor(tcp_in_gripper, dtype=torch.float64)),
+        "templates": templates,
     }
     if optimizer is not None:
         ckpt["optimizer"] = optimizer.state_dict()
@@ -146,4 +148,10 @@ def model_from_checkpoint(ckpt: dict | str | os.PathLike, expected_config: Imagi
         model.load_state_dict(ckpt["model"])
     except RuntimeError as e:
         raise ConfigMismatchError(f"{where}: weights do not fit its config {cfg.name!r} ({e})") from e
+    if cfg.frame_source == "template":
+        from ms_imagine.template_frames import FrameTemplates
+
+        if not ckpt.get("templates"):
+            raise CheckpointError(f"{where}: its config registers frames to templates, and it has none")
+        model.frame_templates = FrameTemplates.from_dict(ckpt["templates"])
     return model.to(map_location).eval()

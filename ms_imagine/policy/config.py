@@ -19,6 +19,7 @@ _LANGUAGES = ("hashed", "clip")
 _SCHEDULES = ("cosine", "exponential", "constant")
 _PLACE_FRAMES = ("world", "placement")
 _PREDICTS = ("points", "pose")
+_FRAME_SOURCES = ("pca", "template")
 
 
 class ConfigMismatchError(ValueError):
@@ -68,6 +69,11 @@ class ImagineConfig:
     """With encoder_frame "pca": compute each cloud's frame from the whole voxelised cloud (preprocessing passes it
     to the model) instead of from the num_points the encoder sees, whose random draws flip a near-symmetric cloud's
     frame often (measured on the StackWine / PhoneOnBase demos: 13-79% of draws)."""
+    frame_source: str = "pca"
+    """With encoder_frame "pca" and dense_frames, where each cloud's frame comes from: "pca" (its PCA frame) or
+    "template" (the rotation that registers its task's template cloud onto it, ms_imagine.template_frames: the same
+    canonical pose in every episode, where a partial view's PCA frame swings; the PCA frame where the registration
+    fails). The templates are the first training demo's clouds of each task, and ship in the checkpoint."""
     frame_flips: bool = False
     """With encoder_frame "pca": stochastic frame averaging over the frame's sign ambiguity (Puny et al. 2022).
     Training draws one of the four proper sign flips of each input's PCA frame at random (targets expressed in a
@@ -88,6 +94,10 @@ class ImagineConfig:
     """Per-point feature size output by each encoder (the paper: 64)."""
     use_color: bool = True
     """Feed RGB (in [0, 1]) to the encoders beside xyz."""
+    colour_cue: bool = False
+    """One more input channel per point: 1 where its colour is the one the instruction names (exactly one colour
+    word, ms_imagine.policy.colours), else 0. It means the same for every colour, so an instruction naming a colour
+    the demos never named still points at its part; the hashed text encoder cannot relate colour words."""
     pick_gripper_canonical: bool = True
     """Pick mode: the gripper cloud P_a, whose pose is always the canonical one, enters phi_a as it is: not rotated
     by the augmentation and not put in a PCA frame (a parallel gripper is mirror symmetric, so its PCA frame is
@@ -183,6 +193,14 @@ class ImagineConfig:
             bad("encoder_align", self.encoder_align, 'aligns the PCA frame: needs encoder_frame="pca"')
         if self.frame_flips and not (self.encoder_frame == "pca" and self.dense_frames):
             bad("frame_flips", self.frame_flips, 'flips the PCA frames: needs encoder_frame="pca" and dense_frames')
+        if self.frame_source not in _FRAME_SOURCES:
+            bad("frame_source", self.frame_source, f"must be one of {_FRAME_SOURCES}")
+        if self.frame_source == "template" and not (self.encoder_frame == "pca" and self.dense_frames):
+            bad("frame_source", self.frame_source, 'registers whole clouds: needs encoder_frame="pca" and dense_frames')
+        if self.frame_source == "template" and self.frame_flips:
+            bad("frame_flips", self.frame_flips, 'flips PCA frames: not with frame_source="template"')
+        if self.colour_cue and not self.use_color:
+            bad("colour_cue", self.colour_cue, "reads the points' colours: needs use_color")
         if self.predicts not in _PREDICTS:
             bad("predicts", self.predicts, f"must be one of {_PREDICTS}")
         if self.predicts == "pose" and self.place_frame != "placement":

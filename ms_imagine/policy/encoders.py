@@ -16,11 +16,13 @@ from torch import nn
 
 from ms_imagine.frames import rotation_from_6d, to_canonical
 
+from .colours import colour_mask, named_colour
 from .config import ImagineConfig
 from .pvcnn import PVCNNEncoder
 from .vn import VNFrame
 
-__all__ = ["PointNetEncoder", "PointEncoder", "RotationAlign", "COORD_SCALE", "KINDS", "encoder_frames"]
+__all__ = ["PointNetEncoder", "PointEncoder", "RotationAlign", "COORD_SCALE", "KINDS", "encoder_frames",
+           "colour_cues"]
 
 COORD_SCALE = 10.0  # network inputs are xyz / 0.1 m, so a tabletop object's coordinates are O(1)
 
@@ -63,6 +65,20 @@ def encoder_frames(model: nn.Module, pa: torch.Tensor, pb: torch.Tensor, texts: 
     return (fa if model.phi_a.frame == model.cfg.encoder_frame else None), fb
 
 
+def colour_cues(cfg: ImagineConfig, points: torch.Tensor, texts: Sequence[str]) -> torch.Tensor | None:
+    """(B, N, 1): 1 where a point's rgb (points[..., 3:6]) has the colour texts[b] names (ImagineConfig.colour_cue);
+    None where the config has no cue."""
+    if not cfg.colour_cue:
+        return None
+    cue = torch.zeros(points.shape[0], points.shape[1], 1, dtype=points.dtype, device=points.device)
+    for b, text in enumerate(texts):
+        name = named_colour(text)
+        if name is not None:
+            mask = colour_mask(points[b, :, 3:6].detach().cpu().double().numpy(), name)
+            cue[b, :, 0] = torch.from_numpy(mask).to(cue)
+    return cue
+
+
 class RotationAlign(nn.Module):
     """A T-Net that outputs a rotation: (B, N, C) point features -> (B, 3, 3), the identity at initialisation."""
 
@@ -85,7 +101,8 @@ class PointEncoder(nn.Module):
         super().__init__()
         self.frame = cfg.encoder_frame if frame is None else frame
         self.use_color = cfg.use_color
-        in_ch = 6 if cfg.use_color else 3
+        self.colour_cue = cfg.colour_cue
+        in_ch = (6 if cfg.use_color else 3) + int(cfg.colour_cue)
         if cfg.encoder == "pvcnn":
             self.backbone: nn.Module = PVCNNEncoder(in_ch, cfg.encoder_channels, cfg.encoder_resolutions,
                                                     cfg.encoder_global, cfg.feat_dim, dropout=cfg.dropout)
@@ -115,7 +132,9 @@ class PointEncoder(nn.Module):
             return centred @ self.vn_frame(centred)
         return centred
 
-    def forward(self, points: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, points: torch.Tensor, frame: torch.Tensor | None = None,
+                cue: torch.Tensor | None = None) -> torch.Tensor:
+        """cue: (B, N, 1) the colour cue (`colour_cues`), which an encoder of a config with colour_cue needs."""
         if points.ndim != 3 or points.shape[-1] < 3:
             raise ValueError(f"encoder input must be (B, N, 3 or 6); got {tuple(points.shape)}")
         if frame is not None and frame.shape != (points.shape[0], 3, 3):
@@ -124,8 +143,13 @@ class PointEncoder(nn.Module):
         if self.use_color and points.shape[-1] < 6:
             raise ValueError(f"this encoder uses colour: input must be (B, N, 6); got {tuple(points.shape)}")
 
+        if self.colour_cue and (cue is None or cue.shape != (*points.shape[:2], 1)):
+            raise ValueError(f"this encoder takes a colour cue of shape {(*points.shape[:2], 1)}")
+        extra = [points[..., 3:6]] if self.use_color else []
+        extra += [cue.to(points)] if self.colour_cue else []
+
         def features(xyz):
-            return torch.cat([xyz * COORD_SCALE, points[..., 3:6]], dim=-1) if self.use_color else xyz * COORD_SCALE
+            return torch.cat([xyz * COORD_SCALE, *extra], dim=-1)
 
         if self.align is not None:
             xyz = xyz @ self.align(features(xyz))

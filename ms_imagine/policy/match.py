@@ -39,6 +39,7 @@ from ms_imagine.dataset import (Sample, conditioning_text, episodes_per_env, gra
 from ms_imagine.geometry import distance_histogram, invert_transform, pick_action, place_action, transform_points
 from ms_imagine.point_registration import (Fit, Prepared, prepare, register, register_parts, register_yaw,
                                           yaw_rotations)
+from ms_imagine.template_frames import word_overlap
 
 from .colours import colour_mask, named_colour
 
@@ -150,8 +151,7 @@ class MatchPolicy:
         exact = [d for d in same_kind if d.text == text]
         if exact:
             return exact
-        words = set(text.split())
-        overlap = [len(words & set(d.text.split())) / len(words | set(d.text.split())) for d in same_kind]
+        overlap = [word_overlap(text, d.text) for d in same_kind]
         best = max(overlap)
         return [d for d, o in zip(same_kind, overlap) if o == best]
 

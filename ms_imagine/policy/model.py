@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from .config import ImagineConfig
-from .encoders import KINDS, PointEncoder, encoder_frames
+from .encoders import KINDS, PointEncoder, colour_cues, encoder_frames
 from .generator import make_generator
 from .language import LanguageEncoder
 from .pose import PoseModel
@@ -57,7 +57,8 @@ class ImaginationModel(nn.Module):
         dense_frames, with pca encoders: the Policy and the Dataset pass them); None: each encoder takes the frame of
         the points it is given.  Ignored by encoders without a PCA frame."""
         fa, fb = encoder_frames(self, pa, pb, texts, frames)
-        feats = torch.cat([self.phi_a(pa, fa), self.phi_b(pb, fb)], dim=1)
+        cue_a, cue_b = colour_cues(self.cfg, pa, texts), colour_cues(self.cfg, pb, texts)
+        feats = torch.cat([self.phi_a(pa, fa, cue_a), self.phi_b(pb, fb, cue_b)], dim=1)
         lang = self.language(list(texts))
         return self.generator.prepare(feats, lang, pa.shape[1])
 
@@ -133,6 +134,6 @@ class ImaginationModel(nn.Module):
 
 def make_model(cfg: ImagineConfig, kind: str) -> nn.Module:
     """The model a config describes: an ImaginationModel (predicts "points") or the pose baseline (predicts "pose")."""
-    if cfg.predicts == "pose":
-        return PoseModel(cfg, kind)
-    return ImaginationModel(cfg, kind)
+    model = PoseModel(cfg, kind) if cfg.predicts == "pose" else ImaginationModel(cfg, kind)
+    model.frame_templates = None  # a FrameTemplates where cfg.frame_source is "template" (set by training / loading)
+    return model

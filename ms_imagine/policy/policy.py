@@ -149,12 +149,13 @@ class Policy:
                            generator=self.generator, frames=tuple(f.to(dev) for f in frames) if frames else None)
         return gen.double().cpu(), steps
 
-    def _draws(self, model, cloud: torch.Tensor, k: int):
-        """k independent resampling draws of one cloud, voxelised once: (K, N, C), (K, N) rows, centroid,
-        (K, 3, 3) frames."""
+    def _draws(self, model, cloud: torch.Tensor, k: int, part: str, instruction: str):
+        """k independent resampling draws of one cloud ``part`` ("pa" or "pb"), voxelised once: (K, N, C), (K, N)
+        rows, centroid, (K, 3, 3) frames (the model's template frames where it has them)."""
         vs = model.cfg.voxel_size if self.voxel_size is None else self.voxel_size
+        frame_of = model.frame_templates.frame_of(part, instruction) if model.frame_templates is not None else None
         clouds, rows, c, frame = preprocess_cloud(cloud, model.cfg.num_points, vs, generator=self.generator,
-                                                  with_frame=True, draws=k)
+                                                  with_frame=True, draws=k, frame_of=frame_of)
         frames = frame.expand(k, 3, 3)
         if model.cfg.frame_flips:  # frame averaging: the candidates run in the frame set's members in turn
             frames = flipped(frames, torch.arange(k) % SIGN_FLIPS.shape[0])
@@ -210,8 +211,8 @@ class Policy:
         pb = _cloud(P_b, "P_b")
         g_points = torch.as_tensor(self.gripper["points"]).double()
         g_hold = torch.as_tensor(self.gripper["hold"]).double()
-        pa_c, ia, _, fr_a = self._draws(m, g_points, candidates)
-        pb_c, _, c_b, fr_b = self._draws(m, pb, candidates)
+        pa_c, ia, _, fr_a = self._draws(m, g_points, candidates, "pa", instruction)
+        pb_c, _, c_b, fr_b = self._draws(m, pb, candidates, "pb", instruction)
         text = conditioning_text(stage, instruction)
         hold = torch.stack([g_hold[r] for r in ia])
         gen, steps = self._sample(m, pa_c, pb_c, text, steps, a_hold=hold,
@@ -250,8 +251,8 @@ class Policy:
         tcp = torch.as_tensor(np.asarray(current_tcp_pose), dtype=torch.float64)
         if tcp.shape != (4, 4):
             raise ValueError(f"current_tcp_pose must be (4, 4); got {tuple(tcp.shape)}")
-        pa_c, _, c_a, fr_a = self._draws(m, pa, candidates)
-        pb_c, _, c_b, fr_b = self._draws(m, pb, candidates)
+        pa_c, _, c_a, fr_a = self._draws(m, pa, candidates, "pa", instruction)
+        pb_c, _, c_b, fr_b = self._draws(m, pb, candidates, "pb", instruction)
         text = conditioning_text(stage, instruction)
         gen, steps = self._sample(m, pa_c, pb_c, text, steps, frames=(fr_a, fr_b) if m.cfg.dense_frames else None)
         n_a = pa_c.shape[1]

@@ -26,7 +26,7 @@ from torch import nn
 from ms_imagine.geometry import random_rotations, rigid_fit, so3_exp, so3_log
 
 from .config import ImagineConfig
-from .encoders import COORD_SCALE, KINDS, PointEncoder, encoder_frames
+from .encoders import COORD_SCALE, KINDS, PointEncoder, colour_cues, encoder_frames
 from .generator import TimeEmbedding
 from .language import LanguageEncoder
 
@@ -76,7 +76,8 @@ class PoseModel(nn.Module):
             if self.kind == "pick":
                 raise ValueError("the pick model needs a_hold (the canonical gripper points)")
             a_hold = self.phi_a.canonical_xyz(pa[..., :3], fa)
-        feat_a, feat_b = self.phi_a(pa, fa), self.phi_b(pb, fb)
+        feat_a = self.phi_a(pa, fa, colour_cues(self.cfg, pa, texts))
+        feat_b = self.phi_b(pb, fb, colour_cues(self.cfg, pb, texts))
         pooled_a = self.points_a(torch.cat([a_hold.to(feat_a) * COORD_SCALE, feat_a], -1)).amax(1)
         return {"pooled_a": pooled_a, "feat_b": feat_b, "lang": self.language(list(texts)), "a_hold": a_hold,
                 "pb": pb[..., :3]}

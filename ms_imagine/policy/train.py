@@ -299,12 +299,14 @@ class Trainer:
         except (TrainingSetError, FileNotFoundError) as e:  # not a training set, or no samples of this --kind
             raise UsageError(f"--data / --val-data: {e}") from None
         self.summary = self.dataset.summary()
+        self.templates = self._templates()
         self.gripper, self.tcp_in_gripper = None, None
         if args.kind == "pick":
             g_points, g_hold = self.dataset.gripper()
             self.gripper = {"points": torch.from_numpy(g_points), "hold": torch.from_numpy(g_hold)}
             self.tcp_in_gripper = self.dataset.tcp_in_gripper()
         self.model = make_model(cfg, args.kind).to(self.device)
+        self.model.frame_templates = self.templates
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.ema = None
         if cfg.ema_power > 0:
@@ -327,6 +329,26 @@ class Trainer:
                                  num_workers=args.num_workers, persistent_workers=args.num_workers > 0, drop_last=True)
         self.bar = tqdm(total=args.steps, initial=self.step, dynamic_ncols=True,
                         disable=not self.is_main or args.quiet, desc=f"train {args.kind} [{cfg.name}]")
+
+    def _templates(self):
+        """frame_source "template": the FrameTemplates (a resumed run's own, else the first demo of each task), set
+        on the datasets, with every training cloud's frame computed here, once, before any worker starts."""
+        from ms_imagine.template_frames import FrameTemplates
+
+        cfg, kind = self.cfg, self.args.kind
+        if cfg.frame_source != "template":
+            return None
+        parts = ("pb",) if kind == "pick" and cfg.pick_gripper_canonical else ("pa", "pb")
+        saved = (self.resume or {}).get("templates")
+        templates = FrameTemplates.from_dict(saved) if saved else FrameTemplates.from_samples(self.dataset.samples,
+                                                                                                 parts)
+        for ds in (self.dataset, self.val_dataset):
+            if ds is not None:
+                ds.templates = templates
+                for i in range(len(ds)):
+                    for part in parts:
+                        ds.template_frame(i, part)
+        return templates
 
     def _restore(self, resume: dict) -> None:
         import torch
@@ -429,7 +451,8 @@ class Trainer:
                           if k not in ("data", "val_data")},
                  "data": [str(p) for p in args.data], "world_size": self.world, "loss": float(self.loss_ema or 0.0)}
         common = dict(step=self.step, data_summary=self.summary, gripper=self.gripper,
-                      tcp_in_gripper=self.tcp_in_gripper)
+                      tcp_in_gripper=self.tcp_in_gripper,
+                      templates=self.templates.to_dict() if self.templates is not None else None)
         ema = {"ema": self.ema.state_dict()} if self.ema is not None else {}
         save_checkpoint(self.ckpt_path, self.model, optimizer=self.opt, rng=rng, extra={**extra, **ema}, **common)
         if final:
