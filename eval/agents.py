@@ -103,7 +103,7 @@ class KeyframeAgent:
 
     def _cycle(self, env, k: int, predictions: list):
         """Observe, predict the grasp of cycle k; return it and the place-stage callables {stage: fn}."""
-        base = env.unwrapped
+        agent, base = self, env.unwrapped
         # per-step language, as in the authors' data: "pick up the wine by the neck", "place the wine on the rack"
         text = {kf.kind: kf.instruction for kf in base.cycle_keyframes(k)}
         clouds = self._clouds(env)  # the only render before the grasp (of this cycle)
@@ -113,35 +113,53 @@ class KeyframeAgent:
         predictions.append(grasp)
         pick = Choices([matrix_to_pose(g.pose) for g in grasps])
 
-        predicted: dict = {}
+        imagined: dict = {}  # stage -> (the TCP the stage was predicted for, its candidates' TCP poses for it)
 
-        def generate(stage: str):
+        def imagine(stage: str):
             # the executor may ask again (a corrective move); without new observations a second generation
             # would only resample the noise, so each stage is generated once (with its candidates)
-            if stage not in predicted:
+            if stage not in imagined:
                 if self.reobserve:
                     if not after_lift:  # one render serves preplace and place
                         after_lift["clouds"] = self._clouds(env)
                         after_lift["tcp"] = pose_to_matrix(base.agent.tcp.pose)[0].numpy().astype(np.float64)
                     clouds_now, tcp = after_lift["clouds"], after_lift["tcp"]
                 else:
-                    # the object observed where it lay: the executed grasp (a candidate, or its twin) holds it there
-                    clouds_now, tcp = clouds, pose_to_matrix(pick.executed)
+                    # the object observed where it lay, held by the executed grasp, or (asked before the pick, for
+                    # rank_by_reach) by the first candidate: a rigid hold moves the TCP poses with the grasp
+                    clouds_now = clouds
+                    tcp = pose_to_matrix(pick.executed if pick.executed is not None else pick.poses[0])
                 im = self.policy.predict_place(clouds_now["a"], clouds_now["b"], text[stage], tcp, stage)
                 predictions.append(im)
-                if self.settle and "settle" not in after_lift:  # one look serves preplace and place
-                    after_lift["settle"] = self._observed_settle(env, clouds["b"], grasps, tcp)
-                settle = after_lift.get("settle")
-                unsettle = np.eye(4) if settle is None else invert_transform(settle)
-                predicted[stage] = [matrix_to_pose(x.pose @ unsettle) for x in (im, *im.alternatives)]
-            return predicted[stage]
+                imagined[stage] = (tcp, [x.pose for x in (im, *im.alternatives)])
+            return imagined[stage]
+
+        def generate(stage: str):
+            """The stage's candidates for the grasp as executed (and as it settled, with grasp_settle)."""
+            tcp, poses = imagine(stage)
+            executed = tcp if self.reobserve else pose_to_matrix(pick.executed)
+            if self.settle and "settle" not in after_lift:  # one look serves preplace and place
+                after_lift["settle"] = self._observed_settle(env, clouds["b"], grasps, executed)
+            settle = after_lift.get("settle")
+            unsettle = np.eye(4) if settle is None else invert_transform(settle)
+            move = invert_transform(tcp) @ executed
+            return [matrix_to_pose(P @ move @ unsettle) for P in poses]
+
+        def for_grasp(grasp) -> list:
+            tcp, poses = imagine("preplace")
+            move = invert_transform(tcp) @ pose_to_matrix(grasp)
+            return [matrix_to_pose(P @ move) for P in poses]
 
         class StageChoices(Choices):  # generated when the arm first gets to the stage
             def __init__(self, stage):
                 self.stage, self.index, self.executed = stage, 0, None
+                self.for_grasp = for_grasp if stage == "preplace" and not agent.reobserve else None
+                self._poses = None
 
             @property
             def poses(self):
-                return generate(self.stage)
+                if self._poses is None:
+                    self._poses = generate(self.stage)
+                return self._poses
 
         return pick, {s: StageChoices(s) for s in ("preplace", "place")}

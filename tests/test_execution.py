@@ -177,3 +177,57 @@ def test_a_preplace_candidate_is_followed_by_the_place_candidate_that_continues_
     ex.cfg = ExecConfig(place_follows_preplace=True)
     _place_first_reachable(ex, Choices([pre_b, pre_a]), Choices([place_a, place_b]))
     assert ex.ran == (pre_b, place_b)
+
+
+def test_a_grasp_whose_preplace_cannot_be_reached_gives_way_before_the_arm_moves():
+    """Three grasp candidates; the preplace each would lead to (for_grasp: the same object motion, so the TCP moves
+    with the grasp) is reachable only from the third, or only from the second's twin: that one is put first, nothing
+    else is reordered, and chosen records which it was. Without for_grasp (the expert) nothing is checked."""
+    import numpy as np
+    import sapien
+
+    from ms_imagine.execution.config import ExecConfig
+    from ms_imagine.execution.runner import _TWIN, Choices, _rank_by_reach
+
+    grasps = [sapien.Pose([x, 0.0, 0.0]) for x in (0.0, 0.1, 0.2)]
+    lift = sapien.Pose([0.0, 0.0, 0.3])  # the object motion of the preplace: up 30 cm
+
+    class Executor:
+        def __init__(self, cfg, ok):
+            self.cfg, self.ok, self.checked, self.obstacles = cfg, ok, [], None
+
+        def set_obstacles(self, include_moved):
+            self.obstacles = include_moved
+
+        def reachable(self, pose):
+            self.checked.append(pose)
+            return self.ok(pose)
+
+    preplace = Choices([lift])
+    preplace.for_grasp = lambda grasp: [lift * grasp]
+    ex, pick, chosen = Executor(ExecConfig(), lambda p: p.p[0] > 0.15), Choices(list(grasps)), {}
+    _rank_by_reach(ex, pick, preplace, chosen, "reach_pick")
+    assert pick.poses == [grasps[2], grasps[0], grasps[1]] and chosen == {"reach_pick": 2}
+    assert ex.obstacles is False and len(ex.checked) == 3 and np.allclose(ex.checked[-1].p, [0.2, 0.0, 0.3])
+
+    def from_twin_of_second(p):  # reachable only with the TCP turned about its approach axis, at x = 0.1
+        return abs(p.p[0] - 0.1) < 1e-6 and abs(abs(p.q[3]) - 1.0) < 1e-6
+
+    ex, pick, chosen = Executor(ExecConfig(grasp_twins=True), from_twin_of_second), Choices(list(grasps)), {}
+    _rank_by_reach(ex, pick, preplace, chosen, "reach_pick")
+    assert chosen == {"reach_pick": 1} and len(ex.checked) == 4
+    assert np.allclose(pick.poses[0].p, grasps[1].p) and np.allclose(pick.poses[0].q, (grasps[1] * _TWIN).q)
+    assert pick.poses[1:] == [grasps[0], grasps[2]]
+
+    # none reachable within reach_checks: the order stays, and chosen says so
+    ex, pick, chosen = Executor(ExecConfig(reach_checks=2), lambda p: False), Choices(list(grasps)), {}
+    _rank_by_reach(ex, pick, preplace, chosen, "reach_pick")
+    assert pick.poses == grasps and chosen == {"reach_pick": None} and len(ex.checked) == 2
+    # the first is reachable: nothing moves; switched off, or no for_grasp: nothing is checked
+    ex, pick, chosen = Executor(ExecConfig(), lambda p: True), Choices(list(grasps)), {}
+    _rank_by_reach(ex, pick, preplace, chosen, "reach_pick")
+    assert pick.poses == grasps and chosen == {"reach_pick": 0}
+    for cfg, stage in ((ExecConfig(rank_by_reach=False), preplace), (ExecConfig(), Choices([lift]))):
+        ex, pick, chosen = Executor(cfg, lambda p: True), Choices(list(grasps)), {}
+        _rank_by_reach(ex, pick, stage, chosen, "reach_pick")
+        assert chosen == {} and ex.checked == []

@@ -201,6 +201,16 @@ class PandaPlanner(PandaArmMotionPlanningSolver):
             return None
         return min(sols, key=self.ik_cost(q0))
 
+    def reachable(self, pose: sapien.Pose) -> bool:
+        """Whether best_ik finds a configuration at ``pose`` clear of the point-cloud world (nothing attached), leaving
+        the planning random stream as it was: a check must not change the plans that follow it."""
+        draws = self._draws
+        try:
+            with quiet():
+                return self.best_ik(pose, collide=True, attach=False) is not None
+        finally:
+            self._draws = draws
+
     def plan_rrt(self, pose: sapien.Pose, collide: bool, attach: bool):
         with quiet():
             goal_q = self.best_ik(pose, collide, attach)

@@ -63,6 +63,13 @@ class ExecConfig:
     grasp_twins: bool = False
     """where a grasp's pre-pick or pick cannot be planned, try the same grasp turned 180 deg about its approach axis
     (the same parallel-jaw grasp; the wrist's joint range may allow only one), before the next candidate"""
+    rank_by_reach: bool = True
+    """before the first motion of a cycle, where the decisions offer grasp candidates and can say where each would
+    put the preplace (``Choices.for_grasp``): the first grasp (or its twin, with grasp_twins) from which a preplace
+    candidate has a collision-free IK solution is tried first (run_keyframes). A grasp whose preplace the arm cannot
+    reach would otherwise be executed and the episode lost at the preplace. At most ``reach_checks`` IK checks"""
+    reach_checks: int = 32
+    """the most IK checks rank_by_reach spends on a cycle (each about 40 IK restarts)"""
     place_follows_preplace: bool = False
     """a policy's place candidate executed is the one that continues its preplace candidate executed (the nearest, by
     distance plus 5 cm per radian), not the one it ranked first: the two are ranked each on its own, and a place from
@@ -121,7 +128,9 @@ class ExecResult:
     pose_chosen: dict = field(default_factory=dict)
     """for each pick and preplace, named by ``Keyframe.key``: the index of the pose planned among those tried in
     order (a pick's candidates, each then its twin; a preplace's candidates), None where none could be: 0 where the
-    policy's first choice was reachable (run_keyframes)"""
+    policy's first choice was reachable (run_keyframes); and "reach_pick" (cycle k: "reach_pick_k") where rank_by_reach
+    checked: the index of the grasp candidate it put first, 0 where the policy's first had a reachable preplace,
+    None where none had"""
     elapsed_steps: int = 0
     info: dict = field(default_factory=dict)
     message: str = ""

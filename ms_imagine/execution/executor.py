@@ -274,6 +274,11 @@ class KeyframeExecutor:
                     return True
         return self._move(above, collide=True, attach=attach)
 
+    def reachable(self, pose: PoseLike) -> bool:
+        """Whether IK finds an arm configuration at the TCP ``pose`` clear of the collision world as loaded now: a check
+        before committing to a motion, not a plan."""
+        return self.solver.reachable(to_sapien(pose))
+
     def _hold(self, steps: int):
         """Stay still for ``steps`` env steps (gripper as it is)."""
         if steps > 0:

@@ -10,7 +10,9 @@ planned), builds a fresh executor around the cycle's placement and runs pick, th
 ``EXEC_CONFIG.place_motion`` names, then ``wait_for_rest``. A pose may be a pose, a callable evaluated when the arm
 gets there, or :class:`Choices` (candidates, best first): a grasp whose pre-pick or pick cannot be planned gives way to
 its 180-degree twin (``grasp_twins``) and then to the next candidate, and a preplace that cannot be planned to the
-next preplace candidate. A stage that still cannot be planned ends the episode: the result's ``failed_stage``
+next preplace candidate. Before the pick, where the preplace can say where it would go for each grasp
+(``Choices.for_grasp``), a grasp from which no preplace candidate can be reached gives way to one from which one can
+(``ExecConfig.rank_by_reach``). A stage that still cannot be planned ends the episode: the result's ``failed_stage``
 names it (suffixed "_k" after cycle 0); an exception inside the planner does the same as "error: ...". Nothing
 raises for planning failures.
 """
@@ -36,6 +38,10 @@ class Choices:
     """Poses to try in order (best first): one key-frame's candidates. Calling it gives the current one, so it can be
     passed wherever the executor takes a pose or a callable; ``executed`` is the pose the executor actually ran (the
     current candidate, or its twin)."""
+
+    for_grasp = None
+    """A place stage's Choices may set this to a function: grasp TCP pose -> the poses this stage would offer were the
+    object held by that grasp (the same object motions), so that run_keyframes can check them before the pick."""
 
     def __init__(self, poses: list):
         if not poses:
@@ -88,6 +94,31 @@ def _pick_first_reachable(ex: KeyframeExecutor, pick, chosen: Optional[dict] = N
                 tried += 1
         if not choices.advance():
             raise failure
+
+
+def _rank_by_reach(ex: KeyframeExecutor, pick, preplace, chosen: dict, key: str) -> None:
+    """Put first the first grasp candidate (as it is, or as its twin with cfg.grasp_twins) from which one of the
+    preplace's candidates (``preplace.for_grasp``) has an IK solution clear of the scene (the object left out: it is
+    in the hand by then); nothing moves. chosen[key]: that candidate's index, None where no candidate had one within
+    cfg.reach_checks IK checks (the order is then kept)."""
+    for_grasp = getattr(preplace, "for_grasp", None)
+    if not (ex.cfg.rank_by_reach and isinstance(pick, Choices) and callable(for_grasp)):
+        return
+    ex.set_obstacles(include_moved=False)
+    checks = 0
+    chosen[key] = None
+    for i, candidate in enumerate(pick.poses):
+        grasp = to_sapien(candidate)
+        for variant in (grasp, grasp * _TWIN) if ex.cfg.grasp_twins else (grasp,):
+            for pose in for_grasp(variant):
+                if checks >= ex.cfg.reach_checks:
+                    return
+                checks += 1
+                if ex.reachable(pose):
+                    chosen[key] = i
+                    if i or variant is not grasp:
+                        pick.poses = [variant] + [p for j, p in enumerate(pick.poses) if j != i]
+                    return
 
 
 def _follow_preplace(place: Choices, preplace: sapien.Pose) -> None:
@@ -154,6 +185,8 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
         held[pick_key] = False
         try:
             pick, preplace, place = decide(k)
+            if "place" in kinds and cfg.place_motion != "screw":
+                _rank_by_reach(ex, pick, preplace, chosen, _cycle_key("reach_pick", k))
             _pick_first_reachable(ex, pick, chosen, pick_key)
             held[pick_key] = bool(base.agent.is_grasping(base.moved_object)[0])
             if "place" in kinds:
