@@ -9,8 +9,11 @@ same canonical pose, where a PCA frame of a partial view swings and flips betwee
 The template of a task is the first training sample's cloud of that part, centred and voxelised; which task a cloud
 belongs to is read from the instruction (the task whose training instructions share the most words with it). The
 frame follows the cloud: registering the template onto g X gives g times the rotation for X, up to the registration's
-accuracy (millimetres on these clouds), so the canonical coordinates are invariant like a PCA frame's. Where the
-registration fits less than MIN_FIT of the points (another object, a bad view), the PCA frame is used instead.
+accuracy (millimetres on these clouds), so the canonical coordinates are invariant like a PCA frame's. Where a
+symmetric template fits in several ways (a disc at any spin, a slab on either face), the way nearest the template's
+own pose is taken: the frame then keeps the world's directions, which a symmetric object's demos chose their grasps
+in. Where the registration fits less than MIN_FIT of the points (another object, a bad view), the PCA frame is used
+instead.
 """
 
 from __future__ import annotations
@@ -23,10 +26,11 @@ import torch
 
 from ms_imagine.frames import pca_frame
 
-__all__ = ["FrameTemplates", "TEMPLATE_VOXEL", "MIN_FIT", "TEMPLATE_POINTS", "word_overlap"]
+__all__ = ["FrameTemplates", "TEMPLATE_VOXEL", "MIN_FIT", "TIE_FIT", "TEMPLATE_POINTS", "word_overlap"]
 
 TEMPLATE_VOXEL = 0.008  # m: a frame needs degrees, not millimetres; 8 mm voxels make a registration ~0.1-1 s
 MIN_FIT = 0.5
+TIE_FIT = 0.02  # fits this close are a symmetry's alternatives, not a better and a worse registration
 TEMPLATE_POINTS = 2048  # at most this many template points are stored (an evenly strided subset)
 
 
@@ -102,10 +106,18 @@ class FrameTemplates:
         points = np.asarray(xyz, dtype=np.float64)[:, :3]
         if len(points) < 10:
             return None, 0.0
-        fit = register(self._template(part, self.task_of(instruction)), prepare(points, TEMPLATE_VOXEL),
-                       inlier_dist=1.25 * TEMPLATE_VOXEL, coarse_radius=0.04)
+        template, cloud = self._template(part, self.task_of(instruction)), prepare(points, TEMPLATE_VOXEL)
+        kw = dict(inlier_dist=1.25 * TEMPLATE_VOXEL, coarse_radius=0.04)
+        fit = register(template, cloud, **kw)
         if fit.fit < MIN_FIT:
             return None, fit.fit
+        # a symmetric template (a plate's disc, a slab's two faces) fits several turns as well: then the one nearest
+        # the template's own pose, so that the frame keeps the world's directions, in which the demos chose grasps
+        start = np.eye(4)
+        start[:3, 3] = cloud.centroid - template.centroid
+        standing = register(template, cloud, starts=[start], refine=1, **kw)
+        if standing.fit >= fit.fit - TIE_FIT:
+            fit = standing
         return torch.from_numpy(fit.T[:3, :3].copy()), fit.fit
 
     def frame_of(self, part: str, instruction: str):

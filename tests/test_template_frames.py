@@ -49,6 +49,26 @@ def test_a_template_frame_is_the_turn_from_the_template_so_every_episode_gets_th
             assert abs(float(torch.linalg.det(frame)) - 1.0) < 1e-4
 
 
+def test_a_symmetric_object_keeps_the_templates_own_pose_among_the_turns_that_fit_it_alike():
+    """A flat disc fits itself at any spin about its axis: the frame is then the turn nearest the template's own pose
+    (here none), whatever spin the view has, where a best fit would pick any of them; a disc turned on its edge is
+    no such tie and gets its turn."""
+    rng = np.random.default_rng(4)
+
+    def disc(n=1500):
+        r, a = np.sqrt(rng.uniform(0, 1, n)) * 0.1, rng.uniform(0, 2 * np.pi, n)
+        return np.stack([r * np.cos(a), r * np.sin(a), rng.normal(0, 0.001, n)], 1)
+
+    templates = FrameTemplates.from_samples([_sample("Plate-v1", "put the plate in the rack", disc())], ("pb",))
+    for yaw in (0.4, 1.3, 2.5):
+        spin = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        frame = templates.frame(disc() @ spin.T, "pb", "put the plate in the rack").double()
+        assert float(rotation_angle_deg(frame)) < 3.0
+    on_edge = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # 90 deg about x: no spin of the template fits it
+    frame = templates.frame(disc() @ on_edge.T, "pb", "put the plate in the rack").double().numpy()
+    assert abs(abs(frame[:, 2] @ on_edge[:, 2]) - 1.0) < 0.01  # the disc's axis found where it now points
+
+
 def test_a_cloud_its_template_does_not_fit_gets_its_pca_frame():
     rng = np.random.default_rng(1)
     templates, _ = _two_tasks(rng)
