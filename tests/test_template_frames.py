@@ -178,3 +178,25 @@ def test_a_model_with_the_colour_cue_reads_it_and_an_encoder_refuses_to_go_witho
         model.phi_a(pa)
     with pytest.raises(ValueError, match="colour_cue"):
         get_config("cpu", colour_cue=True, use_color=False)
+
+
+@pytest.mark.parametrize("env_id, kind, part", [("PhoneOnBase-v1", "pick", "pb"), ("PhoneOnBase-v1", "preplace", "pa"),
+                                                ("PutPlateInColoredDishRack-v1", "preplace", "pa")])
+def test_on_the_shipped_demos_every_views_vertical_lands_on_one_canonical_axis(env_id, kind, part):
+    """The shipped RLBench demos: the world's vertical, in each of the 10 views' template frames, stays within 2 deg
+    of the first view's (the PCA frames of the same views swing it by more than 10 deg)."""
+    from pathlib import Path
+
+    from ms_imagine.dataset import read_training_set
+
+    demos = Path(__file__).resolve().parents[1] / "ms_imagine" / "checkpoints" / "rlbench" / "demos.h5"
+    samples = [s for s in read_training_set(demos)[0] if s.env_id == env_id and s.kind == kind]
+    templates = FrameTemplates.from_samples(samples, ("pa", "pb"))
+    up = {"template": [], "pca": []}
+    for s in samples:
+        xyz = getattr(s, part)[:, :3].astype(np.float64)
+        xyz = xyz - xyz.mean(0)
+        up["template"].append(templates.frame(xyz, part, s.instruction).double().numpy().T @ [0.0, 0.0, 1.0])
+        up["pca"].append(pca_frame(torch.from_numpy(xyz)[None])[1][0].numpy().T @ [0.0, 0.0, 1.0])
+    spread = {k: max(np.degrees(np.arccos(np.clip(u @ v[0], -1.0, 1.0))) for u in v) for k, v in up.items()}
+    assert len(samples) == 10 and spread["template"] < 2.0 and spread["pca"] > 10.0, spread
