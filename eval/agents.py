@@ -113,39 +113,43 @@ class KeyframeAgent:
         predictions.append(grasp)
         pick = Choices([matrix_to_pose(g.pose) for g in grasps])
 
-        imagined: dict = {}  # stage -> (the TCP the stage was predicted for, its candidates' TCP poses for it)
+        imagined: dict = {}  # stage -> (the TCP the stage was predicted for, its candidates' TCP poses)
 
-        def imagine(stage: str):
+        def imagine(stage: str, tcp: np.ndarray | None = None):
             # the executor may ask again (a corrective move); without new observations a second generation
-            # would only resample the noise, so each stage is generated once (with its candidates)
-            if stage not in imagined:
-                if self.reobserve:
+            # would only resample the noise, so each stage is generated once for a grasp (with its candidates)
+            if self.reobserve:
+                if stage not in imagined:
                     if not after_lift:  # one render serves preplace and place
                         after_lift["clouds"] = self._clouds(env)
                         after_lift["tcp"] = pose_to_matrix(base.agent.tcp.pose)[0].numpy().astype(np.float64)
-                    clouds_now, tcp = after_lift["clouds"], after_lift["tcp"]
-                else:
-                    # the object observed where it lay, held by the executed grasp, or (asked before the pick, for
-                    # rank_by_reach) by the first candidate: a rigid hold moves the TCP poses with the grasp
-                    clouds_now = clouds
-                    tcp = pose_to_matrix(pick.executed if pick.executed is not None else pick.poses[0])
-                im = self.policy.predict_place(clouds_now["a"], clouds_now["b"], text[stage], tcp, stage)
+                    im = self.policy.predict_place(after_lift["clouds"]["a"], after_lift["clouds"]["b"], text[stage],
+                                                   after_lift["tcp"], stage)
+                    predictions.append(im)
+                    imagined[stage] = (after_lift["tcp"], [x.pose for x in (im, *im.alternatives)])
+                return imagined[stage]
+            # the object observed where it lay, held by the grasp executed, or (asked before the pick, for
+            # rank_by_reach) by the first candidate; a policy is asked again only where another grasp was executed
+            tcp = pose_to_matrix(pick.poses[0]) if tcp is None else tcp
+            if stage not in imagined or not np.allclose(imagined[stage][0], tcp, atol=1e-9):
+                im = self.policy.predict_place(clouds["a"], clouds["b"], text[stage], tcp, stage)
                 predictions.append(im)
                 imagined[stage] = (tcp, [x.pose for x in (im, *im.alternatives)])
             return imagined[stage]
 
         def generate(stage: str):
             """The stage's candidates for the grasp as executed (and as it settled, with grasp_settle)."""
-            tcp, poses = imagine(stage)
-            executed = tcp if self.reobserve else pose_to_matrix(pick.executed)
+            executed = None if self.reobserve else pose_to_matrix(pick.executed)
+            tcp, poses = imagine(stage, executed)
             if self.settle and "settle" not in after_lift:  # one look serves preplace and place
-                after_lift["settle"] = self._observed_settle(env, clouds["b"], grasps, executed)
+                after_lift["settle"] = self._observed_settle(env, clouds["b"], grasps, tcp)
             settle = after_lift.get("settle")
             unsettle = np.eye(4) if settle is None else invert_transform(settle)
-            move = invert_transform(tcp) @ executed
-            return [matrix_to_pose(P @ move @ unsettle) for P in poses]
+            return [matrix_to_pose(P @ unsettle) for P in poses]
 
         def for_grasp(grasp) -> list:
+            """Where the preplace candidates would put the TCP for another grasp: the object motions of the first
+            candidate's imagination (pose @ tcp^-1, the rigid hold the interface assumes), moved with the grasp."""
             tcp, poses = imagine("preplace")
             move = invert_transform(tcp) @ pose_to_matrix(grasp)
             return [matrix_to_pose(P @ move) for P in poses]

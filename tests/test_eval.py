@@ -198,7 +198,8 @@ def test_the_agent_tries_the_next_candidate_when_a_grasp_cannot_be_planned(monke
     env.close()
     assert len(tried) == 2 and tried[0] > tried[1] + 1.9
     assert res.exec.failed_stage is None and res.exec.success, res.exec.message
-    assert res.exec.pose_chosen == {"pick": 1, "preplace": 0}  # the first grasp was unreachable, the preplace not
+    # the first grasp was unreachable, the preplace not (nor, by the policy's first imagination, its preplace)
+    assert res.exec.pose_chosen == {"reach_pick": 0, "pick": 1, "preplace": 0}
 
 
 def test_sparse_video_recorder_renders_every_kth_step(tmp_path):
