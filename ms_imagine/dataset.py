@@ -277,8 +277,7 @@ class ImagineDataset(Dataset):
     def __init__(self, paths: str | os.PathLike | Sequence[str | os.PathLike], kind: str, num_points: int,
                  voxel_size: float = 0.004, augment: bool = True, center_place_target: bool = True,
                  sample_kinds: Sequence[str] | None = None, rotate_a: bool = True, keep_min: float = 1.0,
-                 place_frame: str = "world", frame_flips: bool = False, placement_pca: bool = True,
-                 templates=None) -> None:
+                 place_frame: str = "world", frame_flips: bool = False, placement_pca: bool = True) -> None:
         """sample_kinds: the sample kinds to use (default KIND_GROUPS[kind]); e.g. kind "place" with ("pick",) is a
         pair-generation model of the pick samples (the pick-part ablation's "place" row).  keep_min < 1 (with
         augment): each draw keeps a uniform fraction in [keep_min, 1] of the voxelised points (random downsampling;
@@ -287,9 +286,9 @@ class ImagineDataset(Dataset):
         (ImagineConfig.place_frame); center_place_target is then moot.  placement_pca False: the target stays in
         the drawn P_a's centred, rotated coordinates, for a model that puts it in a frame it learns (encoder_frame
         "vn").  frame_flips (with augment): each draw's frames get a random proper sign flip
-        (ImagineConfig.frame_flips).  templates (a FrameTemplates): each cloud's frame is its registration to its
-        task's template (ImagineConfig.frame_source "template"), computed once on the unrotated cloud and turned
-        with the draw's rotation."""
+        (ImagineConfig.frame_flips).  Setting ``templates`` (a FrameTemplates, as training does for
+        ImagineConfig.frame_source "template") makes each cloud's frame its registration to its task's template,
+        computed once on the unrotated cloud and turned with the draw's rotation."""
         if place_frame not in ("world", "placement"):
             raise ValueError(f"place_frame={place_frame!r}: must be 'world' or 'placement'")
         if not 0.0 < keep_min <= 1.0:
@@ -315,7 +314,7 @@ class ImagineDataset(Dataset):
         self.place_frame = place_frame if kind == "place" else "world"
         self.placement_pca = placement_pca
         self.frame_flips = frame_flips
-        self.templates = templates
+        self.templates = None  # a FrameTemplates: see the docstring
         self._template_frames: dict[tuple[int, str], torch.Tensor] = {}
         self.samples: list[Sample] = []
         self.file_attrs: dict[str, dict] = {}
