@@ -19,6 +19,7 @@ instead.
 from __future__ import annotations
 
 import functools
+import hashlib
 from typing import Sequence
 
 import numpy as np
@@ -32,6 +33,7 @@ TEMPLATE_VOXEL = 0.008  # m: a frame needs degrees, not millimetres; 8 mm voxels
 MIN_FIT = 0.5
 TIE_FIT = 0.02  # fits this close are a symmetry's alternatives, not a better and a worse registration
 TEMPLATE_POINTS = 2048  # at most this many template points are stored (an evenly strided subset)
+RECENT = 8  # registrations kept, by cloud
 
 
 def word_overlap(a: str, b: str) -> float:
@@ -53,6 +55,8 @@ class FrameTemplates:
                        for part, by_env in clouds.items()}
         self.texts = {env: list(t) for env, t in texts.items()}
         self._prepared: dict[tuple[str, str], object] = {}
+        # the last registrations, by cloud: a policy frames the same observed cloud at the preplace and the place
+        self._recent: dict[tuple, tuple[torch.Tensor | None, float]] = {}
 
     @classmethod
     def from_samples(cls, samples: Sequence, parts: Sequence[str]) -> "FrameTemplates":
@@ -99,14 +103,24 @@ class FrameTemplates:
     def registered(self, xyz, part: str, instruction: str) -> tuple[torch.Tensor | None, float]:
         """(rotation (3, 3) float64 with rotation @ template ~ xyz, fit); (None, fit) where it fits under MIN_FIT.
         xyz: (n, 3) centred points."""
-        from ms_imagine.point_registration import prepare, register
-
         if part not in self.clouds:
             raise ValueError(f"no templates of part {part!r}; these have {sorted(self.clouds)}")
-        points = np.asarray(xyz, dtype=np.float64)[:, :3]
+        points = np.ascontiguousarray(np.asarray(xyz, dtype=np.float64)[:, :3])
         if len(points) < 10:
             return None, 0.0
-        template, cloud = self._template(part, self.task_of(instruction)), prepare(points, TEMPLATE_VOXEL)
+        env = self.task_of(instruction)
+        key = (part, env, hashlib.sha1(points.tobytes()).hexdigest())
+        if key not in self._recent:
+            if len(self._recent) >= RECENT:
+                self._recent.pop(next(iter(self._recent)))
+            self._recent[key] = self._register(points, part, env)
+        rotation, fit = self._recent[key]
+        return (None if rotation is None else rotation.clone()), fit
+
+    def _register(self, points: np.ndarray, part: str, env: str) -> tuple[torch.Tensor | None, float]:
+        from ms_imagine.point_registration import prepare, register
+
+        template, cloud = self._template(part, env), prepare(points, TEMPLATE_VOXEL)
         kw = dict(inlier_dist=1.25 * TEMPLATE_VOXEL, coarse_radius=0.04)
         fit = register(template, cloud, **kw)
         if fit.fit < MIN_FIT:

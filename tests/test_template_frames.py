@@ -49,6 +49,25 @@ def test_a_template_frame_is_the_turn_from_the_template_so_every_episode_gets_th
             assert abs(float(torch.linalg.det(frame)) - 1.0) < 1e-4
 
 
+def test_a_cloud_framed_again_is_registered_once_and_its_frame_is_the_same(monkeypatch):
+    """A policy frames the same observed cloud at the preplace and at the place: the second is the first's result."""
+    rng = np.random.default_rng(3)
+    templates, _ = _two_tasks(rng)
+    calls = []
+    register = templates._register
+    monkeypatch.setattr(templates, "_register", lambda *a: calls.append(a[1:]) or register(*a))
+    xyz = _view("hammer", _pose(rng), rng)
+    xyz -= xyz.mean(0)
+    first, fit = templates.registered(xyz, "pb", "put the hammer in the box")
+    kept = first.clone()
+    first[0, 0] = 7.0  # a caller's change to its rotation does not reach the next caller
+    again, fit_again = templates.registered(xyz.copy(), "pb", "put the hammer in the box")
+    other = templates.frame(xyz[:-1], "pb", "put the hammer in the box")
+    assert calls == [("pb", "Hammer-v1"), ("pb", "Hammer-v1")]  # the cloud, then another cloud
+    assert torch.equal(again, kept) and fit_again == fit
+    assert float(rotation_angle_deg(again.T @ other.double())) < 3.0
+
+
 def test_a_symmetric_object_keeps_the_templates_own_pose_among_the_turns_that_fit_it_alike():
     """A flat disc fits itself at any spin about its axis: the frame is then the turn nearest the template's own pose
     (here none), whatever spin the view has, where a best fit would pick any of them; a disc turned on its edge is
