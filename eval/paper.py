@@ -1,4 +1,4 @@
-"""The paper's reported figures, as the task files declare them (``PAPER``, ``SHORT_NAME``; ms_imagine.tasks.registry).
+"""The paper's reported figures, as the task files declare them (``PAPER``, ``SHORT_NAME``; ms_imagine.registration).
 
 RLBench rows: success (%) on 25 test episodes, the mean of 3 runs, with 1, 5 or 10 demos; the key-frame expert row.
 """
@@ -17,9 +17,10 @@ def paper_row(policy: str) -> str:
 
 
 def _cls(env_id: str):
-    from ms_imagine.tasks.registry import task_class
+    """The task's declared metadata, read from its file (ms_imagine.registration); KeyError for another task."""
+    from ms_imagine.registration import declared_tasks
 
-    return task_class(env_id)
+    return declared_tasks()[env_id]
 
 
 def short_name(env_id: str) -> str:
@@ -51,7 +52,7 @@ def paper_stages(env_id: str) -> dict:
 
 
 def task_group(env_id: str) -> str:
-    """The task's group (ms_imagine.tasks.registry.TASK_GROUPS); "other" for a task this package does not have."""
+    """The task's group (ms_imagine.registration.TASK_GROUPS); "other" for a task this package does not have."""
     try:
         return _cls(env_id).GROUP
     except KeyError:
@@ -60,6 +61,6 @@ def task_group(env_id: str) -> str:
 
 def rlbench_order() -> list[str]:
     """The six RLBench tasks in the order of the paper's main table."""
-    from ms_imagine.tasks.registry import task_ids
+    from ms_imagine.registration import task_ids
 
     return task_ids("rlbench")

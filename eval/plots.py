@@ -70,7 +70,7 @@ def success_bar_chart(evaluations: list, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     from ms_imagine.eval.paper import paper_success, short_name
-    from ms_imagine.tasks.registry import task_ids
+    from ms_imagine.registration import task_ids
 
     present = {t["env_id"] for e in evaluations for t in e.tasks}
     envs = [e for e in task_ids() if e in present] + sorted(present - set(task_ids()))

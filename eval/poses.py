@@ -122,14 +122,15 @@ def selection_criteria(rows: list[dict]) -> dict:
 
 
 def main(args: Args) -> int:
+    at_least("--limit", args.limit, 1)
+    seed_range("--seed", args.seed)
+    data = input_file("--data", args.data)  # (these three before torch is imported: answered in a second)
     from ms_imagine.dataset import TrainingSetError, read_training_set, tcp_in_gripper_attr
     from ms_imagine.geometry import invert_transform
     from ms_imagine.policies.base import options_record
 
-    at_least("--limit", args.limit, 1)
-    seed_range("--seed", args.seed)
     try:
-        samples, attrs = read_training_set(input_file("--data", args.data))
+        samples, attrs = read_training_set(data)
         tcp_in_gripper = tcp_in_gripper_attr(attrs, args.data)
     except TrainingSetError as e:
         raise UsageError(f"--data: {e}") from None

@@ -186,7 +186,7 @@ def load_results(given: list[str], default_demos: int = 10) -> tuple[list[Evalua
     for e in evals:  # one folder holding several policies or demo counts: say which in the name
         if names[e.name] > 1:
             e.name = f"{e.name} ({e.policy}" + ("" if e.demos is None else f", {e.demos} demos") + ")"
-    from ms_imagine.tasks.registry import task_ids
+    from ms_imagine.registration import task_ids
 
     order = {e: i for i, e in enumerate(task_ids())}  # the paper's table order
     for e in evals:
@@ -290,7 +290,7 @@ def markdown_table(data: dict, demos: int = 10) -> str:
 
 def _main_table(evals: list[Evaluation]) -> Optional[str]:
     from ms_imagine.eval.paper import paper_success, short_name
-    from ms_imagine.tasks.registry import task_ids
+    from ms_imagine.registration import task_ids
 
     six = task_ids("rlbench")
     rows = [e for e in evals if any(e.task(t) for t in six)]

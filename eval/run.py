@@ -279,7 +279,7 @@ def print_table(results: list[dict], paper_row: Optional[str]) -> None:
 
 def resolve_env_ids(name: str) -> list[str]:
     """-e: an env id (with or without the "ms_imagine:" prefix), a task group, or "all"."""
-    from ms_imagine.tasks.registry import TASK_GROUPS, task_ids
+    from ms_imagine.registration import TASK_GROUPS, task_ids
 
     name = choice("-e", name.removeprefix("ms_imagine:"), [*task_ids(), "all", *TASK_GROUPS], "env id or group")
     if name == "all":

@@ -18,19 +18,21 @@ class Args:
 
 
 def registered_env_ids(group: Optional[str] = None) -> list[str]:
-    """Env ids of this package's tasks (of one group), in the paper's table order (importing ms_imagine.tasks
-    registers them)."""
-    from ms_imagine.tasks.registry import task_ids
+    """Env ids of this package's tasks (of one group), in the paper's table order, read from the task files without
+    importing them (importing ms_imagine.tasks registers them, and checks that they are these)."""
+    from ms_imagine.registration import task_ids
 
     return task_ids(group)
 
 
 def main(args: Args) -> int:
-    from ms_imagine.tasks.registry import TASK_GROUPS, task_class
+    from ms_imagine.registration import TASK_GROUPS
 
     if args.group is not None:
         choice("--group", args.group, TASK_GROUPS, "task group")
     from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from ms_imagine.tasks.registry import task_class
 
     for env_id in registered_env_ids(args.group):
         if args.verbose:

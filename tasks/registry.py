@@ -9,31 +9,43 @@ from __future__ import annotations
 
 from mani_skill.utils.registration import REGISTERED_ENVS
 
+from ms_imagine.registration import METADATA, TASK_GROUPS, declared_tasks, task_ids
+
 from .base import ImagineTaskEnv
 
 __all__ = ["TASK_GROUPS", "task_ids", "task_class", "ALL_TASKS", "RLBENCH_TASKS"]
 
-TASK_GROUPS = ("rlbench", "real-robot", "long-horizon", "articulated", "ablation")
-
 
 def _classes() -> dict[str, type]:
-    found = {i: s.cls for i, s in REGISTERED_ENVS.items() if isinstance(s.cls, type) and issubclass(s.cls, ImagineTaskEnv)}
+    found = {i: s.cls for i, s in REGISTERED_ENVS.items() if isinstance(s.cls, type)
+             and issubclass(s.cls, ImagineTaskEnv) and s.cls.__module__.startswith(f"{__package__}.")}
     for env_id, cls in found.items():
         if cls.GROUP not in TASK_GROUPS:
             raise ValueError(f"{env_id}: GROUP must be one of {TASK_GROUPS}; got {cls.GROUP!r}")
-    return dict(sorted(found.items(), key=lambda kv: (kv[1].PAPER_ORDER, kv[0])))
+    return found
 
 
-def task_ids(group: str | None = None) -> list[str]:
-    """Env ids of this package's tasks (of one group), in the paper's table order."""
-    if group is not None and group not in TASK_GROUPS:
-        raise ValueError(f"unknown task group {group!r}; one of {TASK_GROUPS}")
-    return [i for i, cls in _classes().items() if group is None or cls.GROUP == group]
+def _check_declared(classes: dict[str, type]) -> None:
+    """task_ids() and the commands' checks read the task files without importing them (ms_imagine.registration):
+    every class must hold what its file was read to declare, so a metadata value the reader cannot see (not a literal
+    in the class body) fails here, not in a command."""
+    declared = declared_tasks()
+    if set(declared) != set(classes):
+        raise ValueError(f"the task files declare {sorted(declared)} but {sorted(classes)} registered")
+    for env_id, cls in classes.items():
+        for name in METADATA:
+            if getattr(declared[env_id], name) != getattr(cls, name):
+                raise ValueError(f"{env_id}: {name} is {getattr(cls, name)!r}, but its file was read to declare "
+                                 f"{getattr(declared[env_id], name)!r}: assign it a literal in the class body")
+
+
+_CLASSES = _classes()
+_check_declared(_CLASSES)
 
 
 def task_class(env_id: str) -> type:
     try:
-        return _classes()[env_id]
+        return _CLASSES[env_id]
     except KeyError:
         raise KeyError(f"{env_id!r} is not an ms-imagine task; ms-imagine tasks: {', '.join(task_ids())}") from None
 

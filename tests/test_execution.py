@@ -113,7 +113,26 @@ def test_every_task_declares_its_metadata_and_execution():
         names.add(cls.SHORT_NAME)
         assert isinstance(cls.EXEC_CONFIG, ExecConfig)
     assert len(task_ids("rlbench")) == 6
-    assert sum(len(task_ids(g)) for g in TASK_GROUPS) == len(ALL_TASKS)
+
+
+def test_the_metadata_read_from_the_task_files_is_what_the_classes_hold():
+    """`-e`, the shipped models and the paper's figures come from the task files read without importing them; the
+    registry refuses, on import, a class whose metadata the reading missed."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from ms_imagine.registration import METADATA, declared_tasks
+    from ms_imagine.tasks.registry import _check_declared, task_class
+
+    classes = {env_id: task_class(env_id) for env_id in declared_tasks()}
+    for env_id, declared in declared_tasks().items():
+        assert declared.max_episode_steps == REGISTERED_ENVS[env_id].max_episode_steps, env_id
+        assert {n: getattr(declared, n) for n in METADATA} == {n: getattr(classes[env_id], n) for n in METADATA}
+    # a value set otherwise than by a literal in the class body (here: by a subclass the files do not declare)
+    renamed = type("Renamed", (classes["StackWine-v1"],), {"SHORT_NAME": "renamed"})
+    with pytest.raises(ValueError, match="SHORT_NAME is 'renamed'.*assign it a literal"):
+        _check_declared({**classes, "StackWine-v1": renamed})
+    with pytest.raises(ValueError, match="the task files declare"):
+        _check_declared({e: c for e, c in classes.items() if e != "StackWine-v1"})
 
 
 def test_paper_figures_come_from_the_task_files():

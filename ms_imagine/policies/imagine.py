@@ -73,13 +73,17 @@ def model_folder(checkpoint: Optional[str], env_id: str, policy: str) -> str:
 def flow_steps_of(folder: str) -> Optional[int]:
     """The Euler steps the models of ``folder`` generate with by default (their configs' sample_steps), where the
     pick and place models agree."""
-    from ms_imagine.policy.checkpoint import CheckpointError, load_checkpoint
-
     from .loading import checkpoint_paths
+
+    try:
+        paths = checkpoint_paths(folder, required=False)
+    except FileNotFoundError as e:  # (before torch is imported: this answer takes a second)
+        raise UsageError(f"--checkpoint: {e}") from None
+    from ms_imagine.policy.checkpoint import CheckpointError, load_checkpoint
 
     steps = set()
     try:
-        for path in checkpoint_paths(folder, required=False).values():
+        for path in paths.values():
             steps.add(load_checkpoint(path)["config"].get("sample_steps"))
     except (FileNotFoundError, CheckpointError, ValueError) as e:
         raise UsageError(f"--checkpoint: {e}") from None

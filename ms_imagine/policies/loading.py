@@ -42,10 +42,10 @@ SHORTLIST = 10  # demos registered per key-frame (--shortlist; the shipped sets 
 def shipped_models(env_id: str, policy: str = "imagine") -> Optional[Path]:
     """The folder of a task's shipped models for --policy imagine or pose (ms_imagine/checkpoints/MODELS, or
     MODELS_pose, the task's MODELS attribute); None where none is shipped."""
-    from ms_imagine.tasks.registry import task_class
+    from ms_imagine.registration import declared_tasks
 
     try:
-        name = task_class(env_id).MODELS
+        name = declared_tasks()[env_id].MODELS
     except KeyError:  # a task this package does not have
         return None
     if name is None:

@@ -201,11 +201,11 @@ class Trainer:
     """One training run, step by step: ``Trainer(args).run()`` is ``ms-imagine train``."""
 
     def __init__(self, args: Args):
+        _check(args)  # (before torch is imported: a mistake is answered in a second)
         import torch
 
         from .policy import auto_device
 
-        _check(args)
         if args.threads:
             torch.set_num_threads(args.threads)
         self.args = args
