@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 CLI := .venv/bin/ms-imagine
 
-.PHONY: setup test quickstart bench clean-venv
+.PHONY: setup test test-end-to-end quickstart bench clean-venv
 
 setup:
 	@bash setup.sh
@@ -10,7 +10,11 @@ setup:
 # -n auto: one pytest worker per CPU core (pytest-xdist); the simulation tests are single-threaded;
 # --durations: the slowest tests are listed, so the suite's time budget can be kept
 test: setup
-	$(PY) -m pytest -n auto --durations=25
+	$(PY) -m pytest -n auto --durations=25 -m "not end_to_end"
+
+# the tests that run whole commands over minutes (pyproject's end_to_end marker); .ci/run runs them after `make test`
+test-end-to-end: setup
+	$(PY) -m pytest -n auto --durations=10 -m end_to_end
 
 quickstart: setup
 	$(CLI) quickstart

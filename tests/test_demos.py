@@ -68,6 +68,7 @@ def test_recorded_actions_reproduce_keyframe_poses(demos):
         env.close()
 
 
+@pytest.mark.end_to_end
 def test_maniskill_replay_tool_converts_to_pointcloud_ee_delta(demos, tmp_path):
     h5, _ = demos
     work = tmp_path / "replay"

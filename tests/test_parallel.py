@@ -100,6 +100,7 @@ def test_parallel_equals_serial(serial, tmp_path):
     assert check.returncode == 0 and "4 episodes compared" in check.stdout, check.stdout
 
 
+@pytest.mark.end_to_end
 def test_ray_equals_serial(serial, ray_head, tmp_path):
     address, env = ray_head
     path = tmp_path / "ray.json"
@@ -127,7 +128,7 @@ def test_resume_after_ctrl_c_ends_with_the_uninterrupted_json(serial, tmp_path):
 
 
 @pytest.mark.parametrize("mode", ["once", "always"])
-@pytest.mark.parametrize("where", ["processes", "ray"])
+@pytest.mark.parametrize("where", ["processes", pytest.param("ray", marks=pytest.mark.end_to_end)])
 def test_a_killed_worker_has_its_episode_tried_again_and_nothing_is_lost(where, mode, serial, tmp_path, request):
     policy = tmp_path / "dies.py"
     policy.write_text(DIES.format(mark=str(tmp_path / "mark"), mode=mode))
@@ -152,6 +153,7 @@ def test_a_killed_worker_has_its_episode_tried_again_and_nothing_is_lost(where, 
                                                                        if e[:2] != (1, 10000)]
 
 
+@pytest.mark.end_to_end
 def test_demos_generated_on_ray_are_those_of_as_many_processes(ray_head, tmp_path):
     """`demos generate --ray`: each Ray task records its share of the seeds where it runs and sends it back; the
     merged trajectory is the one --num-procs writes, seed by seed and action by action."""

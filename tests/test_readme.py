@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 README = Path(__file__).resolve().parent.parent / "README.md"
 SIZES = "N=1 STEPS=2 EPISODES=1"
 
@@ -19,6 +21,7 @@ def readme_flow() -> str:
     return m.group(1)
 
 
+@pytest.mark.end_to_end
 def test_readme_flow_runs_as_written(tmp_path):
     block = readme_flow()
     first, rest = block.split("\n", 1)
