@@ -5,12 +5,13 @@
 in SAPIEN, ManiSkill or mplib. So ``import ms_imagine`` registers a gymnasium spec per task whose entry point imports
 ``ms_imagine.tasks`` on the first ``gym.make`` (the way gymnasium registers its own envs by entry-point strings);
 ``ms_imagine.tasks`` then registers every task with ManiSkill's ``register_env``, which replaces these specs with
-ManiSkill's own (after dropping these, which it tells by their entry point's module). The env ids and time limits are read from the
-``@register_env(...)`` lines of the task files.
+ManiSkill's own (after dropping these, which it tells by their entry point's module). The env ids and time limits are
+read from the ``@register_env(...)`` lines of the task files.
 
-The same reading gives each task's literal metadata (``GROUP``, ``SHORT_NAME``, ``PAPER_ORDER``, ``MODELS``, ``PAPER``), so
-the commands check ``-e``, find a task's shipped models and report the paper's figures in a second instead of the simulator's import time;
-ms_imagine.tasks.registry checks on import that every class holds what its file was read to declare.
+The same reading gives each task's literal metadata (``GROUP``, ``SHORT_NAME``, ``PAPER_ORDER``, ``MODELS``,
+``PAPER``), so the commands check ``-e``, find a task's shipped models and report the paper's figures in a second,
+not after the simulator's import; ms_imagine.tasks.registry checks on import that every class holds what its file
+was read to declare.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from functools import lru_cache, partial
 from pathlib import Path
 from typing import Optional
 
-__all__ = ["DeclaredTask", "TASK_GROUPS", "declared_tasks", "register_lazily", "task_ids"]
+__all__ = ["DeclaredTask", "METADATA", "TASK_GROUPS", "declared_tasks", "register_lazily", "task_ids"]
 
 TASK_GROUPS = ("rlbench", "real-robot", "long-horizon", "articulated", "ablation")
 

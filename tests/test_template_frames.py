@@ -128,6 +128,25 @@ def test_templates_ride_in_a_weights_only_checkpoint_and_are_required_there(tmp_
         model_from_checkpoint(bare)
 
 
+def test_an_evaluation_of_models_trained_with_template_frames_and_the_cue_says_so_in_its_title(tmp_path):
+    """Report's rows are titled by the policy: models trained otherwise than the shipped ones get their own title."""
+    from ms_imagine.policies.imagine import ImagineOptions, ImaginePolicy
+    from ms_imagine.policy.checkpoint import save_checkpoint
+    from ms_imagine.policy.config import get_config
+    from ms_imagine.policy.model import make_model
+
+    templates, _ = _two_tasks(np.random.default_rng(4))
+    for name, overrides in (("plain", {}), ("both", dict(frame_source="template", colour_cue=True))):
+        for kind in ("pick", "place"):
+            cfg = get_config("cpu", num_points=32, **overrides)
+            save_checkpoint(tmp_path / name / f"{kind}.pt", make_model(cfg, kind), step=1, data_summary={},
+                            templates=templates.to_dict() if overrides else None)
+    title = {name: ImaginePolicy.title(ImagineOptions(checkpoint=str(tmp_path / name), refine="none"))
+             for name in ("plain", "both")}
+    assert title == {"plain": "Imagination Policy (ms-imagine)",
+                     "both": "Imagination Policy with template frames and a colour cue (ms-imagine)"}
+
+
 def test_template_frames_make_a_training_draw_exactly_invariant_to_its_rotation(tmp_path):
     path = make_toy_set(tmp_path / "place.h5", samples_per_task=2, objects=["hammer", "wrench"],
                         kinds=("place",), num_object_points=300)

@@ -9,6 +9,7 @@ at all. So `-e all` runs every task as `-e ID` would.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Optional
@@ -70,24 +71,44 @@ def model_folder(checkpoint: Optional[str], env_id: str, policy: str) -> str:
     return model_folders(checkpoint, [env_id], policy)[env_id]
 
 
-def flow_steps_of(folder: str) -> Optional[int]:
-    """The Euler steps the models of ``folder`` generate with by default (their configs' sample_steps), where the
-    pick and place models agree."""
+def model_configs(folder: str) -> dict[str, dict]:
+    """{kind: its ImagineConfig as a dict} of the checkpoints in ``folder``; a UsageError where there are none or one
+    cannot be read."""
     from .loading import checkpoint_paths
 
     try:
         paths = checkpoint_paths(folder, required=False)
     except FileNotFoundError as e:  # (before torch is imported: this answer takes a second)
         raise UsageError(f"--checkpoint: {e}") from None
+    return _configs(tuple((kind, str(p), p.stat().st_mtime_ns) for kind, p in paths.items()))
+
+
+@functools.lru_cache(maxsize=16)
+def _configs(files: tuple) -> dict[str, dict]:
     from ms_imagine.policy.checkpoint import CheckpointError, load_checkpoint
 
-    steps = set()
     try:
-        for path in paths.values():
-            steps.add(load_checkpoint(path)["config"].get("sample_steps"))
+        return {kind: load_checkpoint(path)["config"] for kind, path, _ in files}
     except (FileNotFoundError, CheckpointError, ValueError) as e:
         raise UsageError(f"--checkpoint: {e}") from None
+
+
+def flow_steps_of(folder: str) -> Optional[int]:
+    """The Euler steps the models of ``folder`` generate with by default (their configs' sample_steps), where the
+    pick and place models agree."""
+    steps = {config.get("sample_steps") for config in model_configs(folder).values()}
     return steps.pop() if len(steps) == 1 else None
+
+
+# model inputs a folder's models were trained with beyond the cpu preset, as report's titles name them
+DESIGNS = (("frame_source", "template", "template frames"), ("colour_cue", True, "a colour cue"))
+
+
+def design_of(folder: str) -> list[str]:
+    """The DESIGNS both models of ``folder`` were trained with, in words (rows of models trained otherwise then have
+    their own titles)."""
+    configs = list(model_configs(folder).values())
+    return [words for key, value, words in DESIGNS if configs and all(c.get(key) == value for c in configs)]
 
 
 def model_files(folder: str) -> list[Path]:
@@ -209,11 +230,13 @@ class ImaginePolicy(ModelPolicy):
 
     @classmethod
     def title(cls, options: ImagineOptions) -> str:
+        design = design_of(options.checkpoint) if options.checkpoint is not None else []
+        trained = (" with " + " and ".join(design)) if design else ""
         how = {"none": "", "icp": ", ICP-refined", "demos": ", refined by the demos"}[options.refine]
         more = [name for name, on in (("averaged", options.refine_average), ("settled", options.grasp_settle),
                                       ("re-observed", options.reobserve)) if on]
         extra = (", " + " and ".join(more)) if more else ""
-        return f"Imagination Policy{how}{extra} (ms-imagine)"
+        return f"Imagination Policy{trained}{how}{extra} (ms-imagine)"
 
     @classmethod
     def create(cls, options: ImagineOptions, env_id: str, seed: int) -> "ImaginePolicy":
