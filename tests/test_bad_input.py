@@ -157,6 +157,8 @@ CASES = [
     ("eval-ray-nobody-there", "eval -e PhoneOnBase-v1 --policy expert --ray 127.0.0.1:1", 2,
      "--ray 127.0.0.1:1: no Ray cluster there"),
     ("eval-ray-auto-none", "eval -e PhoneOnBase-v1 --policy expert --ray auto", 2, "--ray auto: no Ray cluster there"),
+    ("eval-aim-error-negative", "eval -e PhoneOnBase-v1 --policy expert --aim-error-mm -1", 2,
+     "--aim-error-mm must be >= 0"),
     ("eval-num-procs-zero", "eval -e PhoneOnBase-v1 --policy expert --num-procs 0", 2, "--num-procs must be >= 1"),
     ("generate-ray-nobody-there", "demos generate -e PhoneOnBase-v1 --ray 127.0.0.1:1 --output-dir gen", 2,
      "--ray 127.0.0.1:1: no Ray cluster there"),

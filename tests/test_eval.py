@@ -28,7 +28,8 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     data = json.loads((tmp_path / "out.json").read_text())
     assert JSON_KEYS <= set(data)
     assert data["env_id"] == env_id and data["policy"] == "expert" and data["num_episodes"] == 1
-    assert data["policy_options"] == {} and data["paper_row"] == "expert" and data["files"] == {}
+    assert data["policy_options"] == {"aim_error_mm": 0.0, "aim_error_deg": 0.0}
+    assert data["paper_row"] == "expert" and data["files"] == {}
     assert isinstance(data["success_once"], float) and data["success_once"] == 1.0 and data["std_err_episodes"] == 0.0
     (ep,) = data["episodes"]
     assert ep["seed"] == R.TEST_SEED and ep["success_once"] and ep["failed_stage"] is None
@@ -41,6 +42,17 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
 
     assert 0 < ep["episode_len"] <= gym.spec(env_id).max_episode_steps  # within the task's time limit
     assert "success_once: 1.0000" in capsys.readouterr().out
+
+
+def test_an_aimed_expert_holds_the_object_as_far_off_as_asked(tmp_path):
+    """--aim-error-mm / --aim-error-deg: the charger's expert aims within 0.1 mm and 0.05 deg on its own, so the
+    preplace error recorded is the one asked for."""
+    args = _args(tmp_path, env_id="PlugChargerInPowerSupply-v1", aim_error_mm=0.8, aim_error_deg=1.0)
+    assert R.main(args) == 0
+    data = json.loads((tmp_path / "out.json").read_text())
+    assert data["policy_label"] == "expert+aim0.8mm1deg" and "aimed 0.8 mm / 1 deg off" in data["policy_title"]
+    (aim,) = data["episodes"][0]["preplace_error"].values()
+    assert abs(aim["mm"] - 0.8) < 0.15 and abs(aim["deg"] - 1.0) < 0.1
 
 
 def test_planner_failure_is_counted_not_raised(tmp_path, monkeypatch):

@@ -215,21 +215,31 @@ def run_keyframes(env, decide: Callable, cfg: Optional[ExecConfig] = None) -> Ex
     return res
 
 
-def expert_decide(env) -> Callable:
+def expert_decide(env, aim: Optional[sapien.Pose] = None) -> Callable:
     """decide(k) of the key-frame expert: the task's ground-truth poses; preplace and place are read when the arm gets
-    there, from the grasp as it is then."""
+    there, from the grasp as it is then. ``aim``: a rigid error in the moved object's frame; the preplace and place
+    then put the object at its goal poses moved by it (a policy that aims that far off)."""
     base = env.unwrapped
 
+    def place_pose(stage: str):
+        def pose():
+            tcp = to_sapien(base.keyframe_tcp_poses()[stage])
+            if aim is None:
+                return tcp
+            held = to_sapien(base.object_in_tcp())
+            return tcp * held * aim * held.inv()
+
+        return pose
+
     def decide(k: int):
-        return (base.keyframe_tcp_poses()["pick"], lambda: base.keyframe_tcp_poses()["preplace"],
-                lambda: base.keyframe_tcp_poses()["place"])
+        return base.keyframe_tcp_poses()["pick"], place_pose("preplace"), place_pose("place")
 
     return decide
 
 
-def expert_episode(env, cfg: Optional[ExecConfig] = None) -> ExecResult:
-    """The key-frame expert (the paper's upper bound) on a reset env."""
-    return run_keyframes(env, expert_decide(env), cfg)
+def expert_episode(env, cfg: Optional[ExecConfig] = None, aim: Optional[sapien.Pose] = None) -> ExecResult:
+    """The key-frame expert (the paper's upper bound) on a reset env; ``aim``: see expert_decide."""
+    return run_keyframes(env, expert_decide(env, aim), cfg)
 
 
 def solve_expert(env, seed: Optional[int] = None, cfg: Optional[ExecConfig] = None) -> ExecResult:
