@@ -76,8 +76,8 @@ class UsageError(Exception):
 
 # ---------------------------------------------------------------------------------------------------- values
 def at_least(flag: str, value, minimum) -> None:
-    """``flag``'s value must be >= ``minimum`` (None passes: the default applies)."""
-    if value is not None and value < minimum:
+    """``flag``'s value must be >= ``minimum`` (None passes: the default applies; NaN does not)."""
+    if value is not None and not value >= minimum:
         raise UsageError(f"{flag} must be >= {minimum}; got {value}")
 
 

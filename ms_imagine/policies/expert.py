@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ms_imagine.usage import at_least
+from ms_imagine.usage import UsageError, at_least
 
 from .base import EpisodePolicy, EpisodeResult
 
@@ -38,8 +38,11 @@ class ExpertPolicy(EpisodePolicy):
 
     @classmethod
     def resolve(cls, options: ExpertOptions, env_id: str) -> ExpertOptions:
-        at_least("--aim-error-mm", options.aim_error_mm, 0)
-        at_least("--aim-error-deg", options.aim_error_deg, 0)
+        for flag, value, top in (("--aim-error-mm", options.aim_error_mm, 1000.0),
+                                 ("--aim-error-deg", options.aim_error_deg, 180.0)):
+            at_least(flag, value, 0)
+            if value > top:
+                raise UsageError(f"{flag} must be <= {top:g}; got {value}")
         return options
 
     @staticmethod
