@@ -2,7 +2,7 @@
 "Key-Frame Expert" upper bound), executed as the demos were recorded (ms_imagine.execution.runner).
 
 With ``--aim-error-mm`` / ``--aim-error-deg`` it aims its preplace and place that far off, in a direction drawn from
-the episode's seed: how precise a policy must be on a task, and what the executor's insertion recovers."""
+the episode's seed: how precise a policy must be on a task."""
 
 from __future__ import annotations
 
