@@ -248,7 +248,8 @@ CASES = [
     ("report-not-an-evaluation", "report traj.json", 2, "not an evaluation JSON"),
     # ---------------------------------------------------------------- a policy's options, other projects' policies
     ("eval-option-of-another-policy", "eval --policy match --refine demos", 2, "an option of --policy imagine"),
-    ("eval-expert-takes-no-options", "eval --policy expert --candidates 2", 2, "its options: none"),
+    ("eval-option-of-another-policy-for-the-expert", "eval --policy expert --candidates 2", 2,
+     "not of --policy expert (its options: --aim-error-mm, --aim-error-deg)"),
     ("poses-option-of-another-policy", "eval-poses --data train.h5 --policy match --flow-steps 3", 2,
      "an option of --policy imagine / pose"),
     ("poses-expert-is-not-key-frames", "eval-poses --data train.h5 --policy expert", 2, "key-frame policies"),

@@ -49,7 +49,7 @@ def assert_usage_error(out, *words):
 
 def test_eval_flags_of_another_policy_are_refused():
     assert_usage_error(run("eval", "--policy", "expert", "--demos", "x.h5"), "--demos", "--policy imagine / match",
-                       "of --policy expert (its options: none)")
+                       "of --policy expert (its options: --aim-error-mm, --aim-error-deg)")
     assert_usage_error(run("eval", "--policy", "match", "--refine", "demos"), "--refine", "--policy imagine",
                        "its options: --demos, --candidates, --shortlist, --grasp-settle")
     assert_usage_error(run("eval", "--policy", "match", "--checkpoint", "ck"), "--checkpoint",
