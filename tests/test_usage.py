@@ -47,6 +47,19 @@ def assert_usage_error(out, *words):
         assert w in lines[0], lines[0]
 
 
+def test_a_policy_without_options_is_named_so_when_given_another_policys_flag():
+    from ms_imagine.eval.run import check_policy_flags
+    from ms_imagine.policies import EpisodePolicy
+    from ms_imagine.usage import UsageError
+
+    class Plain(EpisodePolicy):
+        def run_episode(self, env):
+            raise AssertionError("not run")
+
+    with pytest.raises(UsageError, match=r"not of --policy Plain \(its options: none\)"):
+        check_policy_flags(["--candidates", "2"], Plain, [])
+
+
 def test_eval_flags_of_another_policy_are_refused():
     assert_usage_error(run("eval", "--policy", "expert", "--demos", "x.h5"), "--demos", "--policy imagine / match",
                        "of --policy expert (its options: --aim-error-mm, --aim-error-deg)")
