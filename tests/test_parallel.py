@@ -30,7 +30,7 @@ class DiesInRunOne(ExpertPolicy):
 
     @classmethod
     def create(cls, options, env_id, seed):
-        policy = cls()
+        policy = cls(options)
         policy.run = seed
         return policy
 
