@@ -78,6 +78,27 @@ def test_a_path_toppra_cannot_time_is_a_planning_failure_not_an_error():
         plan_or_failure(broken)
 
 
+def test_toppra_warnings_of_handled_failures_stay_silent_however_many_plans(capfd):
+    """mplib 0.1.1 adds a console handler to toppra's logger on every plan call, so a long run printed each of toppra's
+    "cannot parametrize" warnings (a failure the executor handles) once per earlier call."""
+    import logging
+
+    import toppra.utils
+    from ms_imagine.execution.backend import plan_or_failure
+
+    def warns(*a, **k):  # what mplib's plan_* do: set toppra's logging up, then time the path
+        toppra.utils.setup_logging("WARNING")
+        logging.getLogger("toppra.algorithm.algorithm").warning("Fail to parametrize path")
+        logging.getLogger("toppra.algorithm.algorithm").error("a real toppra error")
+        return {"status": "Success"}
+
+    for _ in range(5):
+        assert plan_or_failure(warns)["status"] == "Success"
+    err = capfd.readouterr().err
+    assert "Fail to parametrize" not in err and err.count("a real toppra error") == 5, err
+    assert len(logging.getLogger("toppra").handlers) <= 1
+
+
 def test_seeded_planning_repeats_and_seeds_differ(executor):
     """Around a wall of obstacle points, RRTConnect to an IK goal (random restarts) gives the same path for the same
     solver seed and other paths for other seeds: the planner's randomness is there, and seeding controls it (mplib

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import time
 from typing import Callable, Optional
 
@@ -102,6 +103,12 @@ def plan_or_failure(plan_fn, *args, **kwargs) -> dict:
         if "parameterize" not in str(e):
             raise
         return {"status": f"TOPP failed: {e}"}
+    finally:
+        del logging.getLogger("toppra").handlers[1:]  # mplib 0.1.1 adds a console handler on every plan call
+
+
+# toppra warns of each path it cannot time ("Fail to parametrize"), a failure the caller handles: only its errors show
+logging.getLogger("toppra.algorithm").setLevel(logging.ERROR)
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
