@@ -238,3 +238,18 @@ def test_on_the_shipped_demos_every_views_vertical_lands_on_one_canonical_axis(e
         up["pca"].append(pca_frame(torch.from_numpy(xyz)[None])[1][0].numpy().T @ [0.0, 0.0, 1.0])
     spread = {k: max(np.degrees(np.arccos(np.clip(u @ v[0], -1.0, 1.0))) for u in v) for k, v in up.items()}
     assert len(samples) == 10 and spread["template"] < 2.0 and spread["pca"] > 10.0, spread
+
+
+def test_the_shipped_rlbench_pair_is_the_template_frame_pair_with_the_colour_cue():
+    """BENCHMARKS reports the shipped RLBench models as trained with frame_source "template" and colour_cue: both
+    checkpoints say so, and their templates frame every one of the six tasks they were trained on."""
+    from ms_imagine.policies.loading import CHECKPOINT_DIR
+    from ms_imagine.policy.checkpoint import load_checkpoint
+
+    for kind, parts in (("pick", ["pb"]), ("place", ["pa", "pb"])):
+        ckpt = load_checkpoint(CHECKPOINT_DIR / "rlbench" / f"{kind}.pt")
+        assert ckpt["config"]["frame_source"] == "template" and ckpt["config"]["colour_cue"], kind
+        templates = FrameTemplates.from_dict(ckpt["templates"])
+        assert sorted(templates.clouds) == parts
+        assert all(sorted(by_env) == sorted(ckpt["data_summary"]["env_ids"]) and len(by_env) == 6
+                   for by_env in templates.clouds.values()), kind
