@@ -251,6 +251,7 @@ def test_demo_refinement_takes_the_demo_nearest_the_imagination_among_the_well_f
     P_b = np.concatenate([_l_shape(400), np.zeros((400, 3))], 1)
     right = _turn("z", 0, (0.10, 0.0, 0.0))
     imagined = _imagination("place", _turn("z", 4, (0.108, 0.0, 0.0)))  # centimetres and degrees off
+    imagined.steps = 20  # the flow's Euler steps, which the snapped key-frame reports (a registration has none)
     flipped = _imagination("place", _turn("z", 180, (0.10, 0.0, 0.0)), fit=0.97)
     good = _imagination("place", right, fit=0.90)
     poor = _imagination("place", _turn("z", 4, (0.108, 0.0, 0.0)), fit=0.5)  # the imagination itself, badly fitted
@@ -258,7 +259,7 @@ def test_demo_refinement_takes_the_demo_nearest_the_imagination_among_the_well_f
     out = policy.predict_place(P_b, P_b, "put it there", np.eye(4), stage="place")
     np.testing.assert_allclose(out.motion, right)
     assert [a.extra["fit"] for a in out.alternatives] == [0.97]
-    assert out.extra["imagined"] is imagined and 0 < out.extra["snap_mm"] < 20
+    assert out.extra["imagined"] is imagined and 0 < out.extra["snap_mm"] < 20 and out.steps == 20
     strict = _demo_refined(imagined, [flipped, good, poor], fit_margin=0.0)
     assert strict.predict_place(P_b, P_b, "put it there", np.eye(4)).extra["fit"] == 0.97
 

@@ -94,6 +94,7 @@ class DemoRefinedPolicy:
         best = order[0]
         best.alternatives = order[1:]
         best.extra.update(imagined=imagined, snap_mm=1000 * distance(best))
+        best.steps = imagined.steps  # the flow's steps that chose it (a registration alone has none)
         best.seconds = imagined.seconds + time.perf_counter() - t0
         return best
 
