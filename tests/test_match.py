@@ -208,6 +208,7 @@ def test_eval_poses_scores_the_match_policy_on_its_own_demos_near_zero(phone_tra
     assert {r["kind"] for r in data["samples"]} == {"pick", "preplace", "place"}
     for r in data["samples"]:
         assert r["rot_deg"] < 1.0 and r["trans_cm"] < 0.2 and r["chamfer_mm"] < 2.0, r
+        assert r["reregistered"] is False  # (only a demo-refined imagination registers again)
 
 
 def _imagination(kind, motion, fit=1.0, pose=None):
@@ -224,17 +225,22 @@ def _turn(axis: str, deg: float, shift=(0.0, 0.0, 0.0)) -> np.ndarray:
     return T
 
 
-def _demo_refined(imagined, demo_candidates, fit_margin=0.15, metric="pose", average=False):
+def _demo_refined(imagined, demo_candidates, fit_margin=0.15, metric="pose", average=False, near_candidates=None,
+                  contact=False, calls=None):
     """A DemoRefinedPolicy over stubs: the imagination returns `imagined`, the demos `demo_candidates` (best fit
-    first, as MatchPolicy ranks them)."""
+    first, as MatchPolicy ranks them), or `near_candidates` where registered near a goal (``near``); `calls`
+    collects the ``near`` of each demo query."""
     from types import SimpleNamespace
 
     import torch
 
     from ms_imagine.policy.demo_refine import DemoRefinedPolicy
 
-    def ranked(*a, **k):
-        best, *rest = [_imagination(c.kind, c.motion, c.extra["fit"], c.pose) for c in demo_candidates]
+    def ranked(*a, near=None, **k):
+        if calls is not None:
+            calls.append(near)
+        chosen = demo_candidates if near is None or near_candidates is None else near_candidates
+        best, *rest = [_imagination(c.kind, c.motion, c.extra["fit"], c.pose) for c in chosen]
         best.alternatives = rest
         return best
 
@@ -242,7 +248,7 @@ def _demo_refined(imagined, demo_candidates, fit_margin=0.15, metric="pose", ave
                              tcp_in_gripper=torch.eye(4, dtype=torch.float64),
                              predict_place=lambda *a, **k: imagined, predict_pick=lambda *a, **k: imagined)
     demos = SimpleNamespace(demos=demo_candidates, tcp_in_gripper=np.eye(4), predict_place=ranked, predict_pick=ranked)
-    return DemoRefinedPolicy(policy, demos, fit_margin=fit_margin, metric=metric, average=average)
+    return DemoRefinedPolicy(policy, demos, fit_margin=fit_margin, metric=metric, average=average, contact=contact)
 
 
 def test_demo_refinement_takes_the_demo_nearest_the_imagination_among_the_well_fitting_ones():
@@ -262,6 +268,40 @@ def test_demo_refinement_takes_the_demo_nearest_the_imagination_among_the_well_f
     assert out.extra["imagined"] is imagined and 0 < out.extra["snap_mm"] < 20 and out.steps == 20
     strict = _demo_refined(imagined, [flipped, good, poor], fit_margin=0.0)
     assert strict.predict_place(P_b, P_b, "put it there", np.eye(4)).extra["fit"] == 0.97
+
+
+def test_a_snap_far_from_the_imagination_gets_alternatives_registered_at_the_imagined_goal():
+    """Every demo registered the wrong way round on a near-symmetric placement (the goal half a metre from the
+    imagined one): the snap stands (the imagination may be the one that is off), and the demos registered again by
+    their contact regions at the imagined goal follow as alternatives, those landing within FLIPPED of it (though
+    they fit worse than a flipped one), nearest first. A snap within FLIPPED asks once; with ``contact`` there is one
+    query, at the goal."""
+    from ms_imagine.policy.demo_refine import FLIPPED
+
+    P_b = np.concatenate([_l_shape(400), np.zeros((400, 3))], 1)
+    goal = P_b[:, :3].mean(0) + [0.10, 0.0, 0.0]
+    imagined = _imagination("place", _turn("z", 3, (0.104, 0.0, 0.0)))
+    flipped = [_imagination("place", _turn("z", 180, (-0.38, 0.0, 0.0)), fit=f) for f in (0.82, 0.81)]
+    right = _imagination("place", _turn("z", 0, (0.10, 0.0, 0.0)), fit=0.63)
+    off = _imagination("place", _turn("z", 0, (0.13, 0.0, 0.0)), fit=0.60)
+    calls: list = []
+    out = _demo_refined(imagined, flipped, near_candidates=[flipped[0], off, right], calls=calls).predict_place(
+        P_b, P_b, "", np.eye(4))
+    np.testing.assert_allclose(out.motion, flipped[0].motion)
+    assert [a.extra["fit"] for a in out.alternatives] == [0.81, 0.63, 0.60] and out.extra["reregistered"] == 2
+    assert calls[0] is None and np.linalg.norm(calls[1] - goal) < 0.005  # (the centroid of a subsample)
+    out = _demo_refined(imagined, flipped, near_candidates=flipped[::-1]).predict_place(P_b, P_b, "", np.eye(4))
+    assert out.extra["reregistered"] == 0 and len(out.alternatives) == 1  # none lands near: nothing follows
+    near = _imagination("place", _turn("z", 0, (0.10 + FLIPPED / 2, 0.0, 0.0)), fit=0.9)
+    calls.clear()
+    out = _demo_refined(imagined, [near], near_candidates=[right], calls=calls).predict_place(P_b, P_b, "", np.eye(4))
+    np.testing.assert_allclose(out.motion, near.motion)
+    assert calls == [None] and "reregistered" not in out.extra and out.alternatives == []
+    calls.clear()
+    out = _demo_refined(imagined, flipped, near_candidates=[right], contact=True, calls=calls).predict_place(
+        P_b, P_b, "", np.eye(4))
+    np.testing.assert_allclose(out.motion, right.motion)
+    assert len(calls) == 1 and calls[0] is not None and "reregistered" not in out.extra
 
 
 def test_demo_refinement_by_chamfer_ignores_a_spin_about_an_axis_of_symmetry():

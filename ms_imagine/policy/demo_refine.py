@@ -23,6 +23,14 @@ object went) into the observed placement, started where the imagination puts the
 instead of as a whole: where the placement's parts move from one episode to the next (a mug tree's branches: their
 number, heights and turns), the whole-cloud fit lines up the trunk and puts the demo's branch where the observed tree
 has none, while the imagination knows roughly where a branch is.
+
+Without ``contact``, a place key-frame whose snapped goal lies more than ``FLIPPED`` from the imagined one may be a
+flipped registration: a near-symmetric placement (a wine rack turned end for end) can fit every demo's cloud better
+the wrong way round, so every candidate of the pool is wrong alike (the bottle put half a metre from the slot, out of
+reach). It may as well be the imagination that is off (the plate's slots are centimetres apart, and the snap is
+right). So the snap stands, and the demos are registered again by their contact regions started at the imagined
+goal, as with ``contact``: those that land within ``FLIPPED`` of it (the fit margin taken among them) follow the
+pool's candidates as alternatives, tried where none of those can be planned (extra["reregistered"] counts them).
 """
 
 from __future__ import annotations
@@ -43,12 +51,18 @@ __all__ = ["DemoRefinedPolicy"]
 _MAX_POINTS = 512  # points per cloud in the chamfer distance: millimetres do not need more
 METRICS = ("pose", "chamfer")
 AGREE = 0.003  # m: demos whose place is this near the snapped one are averaged with it (a flipped fit is cm off)
+FLIPPED = 0.05  # m: a snapped goal this far from the imagined one is registered again (5 x the imagination's error)
 
 
 def _subsample(points) -> np.ndarray:
     """At most _MAX_POINTS of the xyz of ``points``, the same ones on every call."""
     xyz = np.asarray(points, dtype=np.float64)[:, :3]
     return xyz[np.random.default_rng(0).permutation(len(xyz))[:_MAX_POINTS]]
+
+
+def _ranked(best: Imagination) -> list[Imagination]:
+    """A registration's candidates, best fit first."""
+    return [best, *best.alternatives]
 
 
 def _distance(metric: str, A: np.ndarray, B: np.ndarray, xyz: np.ndarray) -> float:
@@ -85,8 +99,8 @@ class DemoRefinedPolicy:
     def instructions(self, kind: str) -> list[str]:
         return self.policy.instructions(kind)
 
-    def _pool(self, best: Imagination) -> list[Imagination]:
-        ranked = [best, *best.alternatives]
+    def _pool(self, ranked: list[Imagination]) -> list[Imagination]:
+        """Those of ``ranked`` (best fit first) whose fit is within fit_margin of the first's."""
         return [d for d in ranked if d.extra["fit"] >= ranked[0].extra["fit"] - self.fit_margin]
 
     def _snapped(self, imagined: Imagination, pool: list[Imagination], distance, t0: float) -> Imagination:
@@ -102,8 +116,8 @@ class DemoRefinedPolicy:
                      candidates: int = 1) -> Imagination:
         imagined = self.policy.predict_pick(P_b, instruction, steps=steps, stage=stage, candidates=candidates)
         t0 = time.perf_counter()
-        pool = self._pool(self.demos.predict_pick(P_b, instruction, stage=stage, candidates=len(self.demos.demos),
-                                                  shortlist=self.shortlist))
+        pool = self._pool(_ranked(self.demos.predict_pick(P_b, instruction, stage=stage,
+                                                          candidates=len(self.demos.demos), shortlist=self.shortlist)))
         grasp = imagined.pose @ invert_transform(self.policy.tcp_in_gripper.numpy())
         demo_tcp = invert_transform(self.demos.tcp_in_gripper)
 
@@ -118,15 +132,26 @@ class DemoRefinedPolicy:
                                              candidates=candidates)
         t0 = time.perf_counter()
         xyz = _subsample(P_b)
-        near = transform_points(imagined.motion, xyz).mean(0) if self.contact else None
-        pool = self._pool(self.demos.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage,
-                                                   candidates=len(self.demos.demos), shortlist=self.shortlist,
-                                                   near=near))
+        goal = transform_points(imagined.motion, xyz).mean(0)
+
+        def query(near) -> list[Imagination]:
+            return _ranked(self.demos.predict_place(P_a, P_b, instruction, current_tcp_pose, stage=stage,
+                                                    candidates=len(self.demos.demos), shortlist=self.shortlist,
+                                                    near=near))
 
         def distance(d: Imagination) -> float:
             return _distance(self.metric, d.motion, imagined.motion, xyz)
 
-        best = self._snapped(imagined, pool, distance, t0)
+        def gap(d: Imagination) -> float:
+            return float(np.linalg.norm(transform_points(d.motion, xyz).mean(0) - goal))
+
+        best = self._snapped(imagined, self._pool(query(goal if self.contact else None)), distance, t0)
+        if not self.contact and gap(best) > FLIPPED:
+            near = [d for d in query(goal) if gap(d) <= FLIPPED]
+            near = sorted(self._pool(near), key=distance) if near else []
+            best.alternatives += near
+            best.extra["reregistered"] = len(near)
+            best.seconds = imagined.seconds + time.perf_counter() - t0
         return self._averaged(best, xyz, np.asarray(current_tcp_pose, dtype=np.float64)) if self.average else best
 
     def _averaged(self, best: Imagination, xyz: np.ndarray, tcp: np.ndarray) -> Imagination:
