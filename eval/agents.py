@@ -113,7 +113,11 @@ class KeyframeAgent:
         predictions.append(grasp)
         pick = Choices([matrix_to_pose(g.pose) for g in grasps])
 
-        imagined: dict = {}  # stage -> (the TCP the stage was predicted for, its candidates' TCP poses)
+        imagined: dict = {}  # stage -> (the TCP it was predicted for, its candidates' TCP poses, how many fallbacks)
+
+        def candidates(tcp: np.ndarray, im) -> tuple:
+            return tcp, [x.pose for x in (im, *im.alternatives)], int(im.extra.get("fallbacks", 0))
+
 
         def imagine(stage: str, tcp: np.ndarray | None = None):
             # the executor may ask again (a corrective move); without new observations a second generation
@@ -126,7 +130,7 @@ class KeyframeAgent:
                     im = self.policy.predict_place(after_lift["clouds"]["a"], after_lift["clouds"]["b"], text[stage],
                                                    after_lift["tcp"], stage)
                     predictions.append(im)
-                    imagined[stage] = (after_lift["tcp"], [x.pose for x in (im, *im.alternatives)])
+                    imagined[stage] = candidates(after_lift["tcp"], im)
                 return imagined[stage]
             # the object observed where it lay, held by the grasp executed, or (asked before the pick, for
             # rank_by_reach) by the first candidate; a policy is asked again only where another grasp was executed
@@ -134,13 +138,13 @@ class KeyframeAgent:
             if stage not in imagined or not np.allclose(imagined[stage][0], tcp, atol=1e-9):
                 im = self.policy.predict_place(clouds["a"], clouds["b"], text[stage], tcp, stage)
                 predictions.append(im)
-                imagined[stage] = (tcp, [x.pose for x in (im, *im.alternatives)])
+                imagined[stage] = candidates(tcp, im)
             return imagined[stage]
 
         def generate(stage: str):
             """The stage's candidates for the grasp as executed (and as it settled, with grasp_settle)."""
             executed = None if self.reobserve else pose_to_matrix(pick.executed)
-            tcp, poses = imagine(stage, executed)
+            tcp, poses, _ = imagine(stage, executed)
             if self.settle and "settle" not in after_lift:  # one look serves preplace and place
                 after_lift["settle"] = self._observed_settle(env, clouds["b"], grasps, tcp)
             settle = after_lift.get("settle")
@@ -149,10 +153,11 @@ class KeyframeAgent:
 
         def for_grasp(grasp) -> list:
             """Where the preplace candidates would put the TCP for another grasp: the object motions of the first
-            candidate's imagination (pose @ tcp^-1, the rigid hold the interface assumes), moved with the grasp."""
-            tcp, poses = imagine("preplace")
+            candidate's imagination (pose @ tcp^-1, the rigid hold the interface assumes), moved with the grasp; its
+            fallbacks left out (a grasp is not put first for a preplace that is only a fallback)."""
+            tcp, poses, fallbacks = imagine("preplace")
             move = invert_transform(tcp) @ pose_to_matrix(grasp)
-            return [matrix_to_pose(P @ move) for P in poses]
+            return [matrix_to_pose(P @ move) for P in poses[: len(poses) - fallbacks]]
 
         class StageChoices(Choices):  # generated when the arm first gets to the stage
             def __init__(self, stage):

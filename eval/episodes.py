@@ -101,8 +101,8 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
                              for k, (mm, deg) in result.exec.grasp_shift.items()}
         ep["preplace_error"] = {k: {"mm": round(mm, 3), "deg": round(deg, 3)}
                                 for k, (mm, deg) in result.exec.preplace_error.items()}
-        # key-frames whose demo snap was registered again at the imagined goal (demo_refine's FLIPPED)
-        ep["reregistered"] = [p.kind for p in result.predictions if p.extra.get("reregistered")]
+        # key-frames with fallback alternatives (a demo-refined place registered again at the imagined goal)
+        ep["fallbacks"] = [p.kind for p in result.predictions if p.extra.get("fallbacks")]
     imagined = [p for p in result.predictions if hasattr(p, "generated_world")] if result is not None else []
     if image_path is not None and imagined:  # (a prediction without an imagined cloud has nothing to draw)
         from ms_imagine.eval.plots import imagination_png

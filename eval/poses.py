@@ -153,7 +153,7 @@ def main(args: Args) -> int:
             im = policy.predict_place(s.pa, s.pb, s.instruction, np.eye(4), s.kind)
             pred, true = im.motion, invert_transform(s.Ta.astype(np.float64)) @ s.Tb.astype(np.float64)
         rows.append(dict(env_id=s.env_id, kind=s.kind, source=s.source, seconds=im.seconds,
-                         reregistered=bool(im.extra.get("reregistered", False)),  # (demo_refine's FLIPPED)
+                         fallbacks=int(im.extra.get("fallbacks", 0)),  # (demo_refine's FLIPPED)
                          **pose_errors(np.asarray(pred, dtype=np.float64), true, pb)))
     summary = _summary(rows)
     criteria = selection_criteria(rows)

@@ -38,7 +38,7 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     assert list(ep["grasp_shift"]) == ["pick"] and 0 < shift["mm"] < 10 and 0 <= shift["deg"] < 5
     (aim,) = ep["preplace_error"].values()  # the expert aims its place within a few millimetres (the arm's tracking)
     assert list(ep["preplace_error"]) == ["preplace"] and 0 < aim["mm"] < 5 and 0 <= aim["deg"] < 2
-    assert ep["reregistered"] == []  # (the expert registers nothing to demos)
+    assert ep["fallbacks"] == []  # (the expert predicts nothing)
     import gymnasium as gym
 
     assert 0 < ep["episode_len"] <= gym.spec(env_id).max_episode_steps  # within the task's time limit

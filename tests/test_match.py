@@ -208,7 +208,7 @@ def test_eval_poses_scores_the_match_policy_on_its_own_demos_near_zero(phone_tra
     assert {r["kind"] for r in data["samples"]} == {"pick", "preplace", "place"}
     for r in data["samples"]:
         assert r["rot_deg"] < 1.0 and r["trans_cm"] < 0.2 and r["chamfer_mm"] < 2.0, r
-        assert r["reregistered"] is False  # (only a demo-refined imagination registers again)
+        assert r["fallbacks"] == 0  # (only a demo-refined imagination registers again)
 
 
 def _imagination(kind, motion, fit=1.0, pose=None):
@@ -288,20 +288,20 @@ def test_a_snap_far_from_the_imagination_gets_alternatives_registered_at_the_ima
     out = _demo_refined(imagined, flipped, near_candidates=[flipped[0], off, right], calls=calls).predict_place(
         P_b, P_b, "", np.eye(4))
     np.testing.assert_allclose(out.motion, flipped[0].motion)
-    assert [a.extra["fit"] for a in out.alternatives] == [0.81, 0.63, 0.60] and out.extra["reregistered"] == 2
+    assert [a.extra["fit"] for a in out.alternatives] == [0.81, 0.63, 0.60] and out.extra["fallbacks"] == 2
     assert calls[0] is None and np.linalg.norm(calls[1] - goal) < 0.005  # (the centroid of a subsample)
     out = _demo_refined(imagined, flipped, near_candidates=flipped[::-1]).predict_place(P_b, P_b, "", np.eye(4))
-    assert out.extra["reregistered"] == 0 and len(out.alternatives) == 1  # none lands near: nothing follows
+    assert out.extra["fallbacks"] == 0 and len(out.alternatives) == 1  # none lands near: nothing follows
     near = _imagination("place", _turn("z", 0, (0.10 + FLIPPED / 2, 0.0, 0.0)), fit=0.9)
     calls.clear()
     out = _demo_refined(imagined, [near], near_candidates=[right], calls=calls).predict_place(P_b, P_b, "", np.eye(4))
     np.testing.assert_allclose(out.motion, near.motion)
-    assert calls == [None] and "reregistered" not in out.extra and out.alternatives == []
+    assert calls == [None] and "fallbacks" not in out.extra and out.alternatives == []
     calls.clear()
     out = _demo_refined(imagined, flipped, near_candidates=[right], contact=True, calls=calls).predict_place(
         P_b, P_b, "", np.eye(4))
     np.testing.assert_allclose(out.motion, right.motion)
-    assert len(calls) == 1 and calls[0] is not None and "reregistered" not in out.extra
+    assert len(calls) == 1 and calls[0] is not None and "fallbacks" not in out.extra
 
 
 def test_demo_refinement_by_chamfer_ignores_a_spin_about_an_axis_of_symmetry():

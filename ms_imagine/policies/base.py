@@ -59,7 +59,9 @@ class Keyframe:
     the held object that ``pose`` makes (place stages; the identity for a pick). alternatives: the next-best
     decisions, best first, which the executor tries where this one cannot be planned. extra: anything else; a pick
     may carry ``extra["settle"]``, (4, 4) in the TCP frame: how the object settles in the hand as the fingers close
-    (the agent's ``grasp_settle`` applies it to the place).
+    (the agent's ``grasp_settle`` applies it to the place); a place or preplace ``extra["fallbacks"]``, n: its last n
+    alternatives are fallbacks, which the agent does not count when it ranks the grasps by whether their preplace can
+    be reached.
     """
 
     kind: str

@@ -30,7 +30,9 @@ the wrong way round, so every candidate of the pool is wrong alike (the bottle p
 reach). It may as well be the imagination that is off (the plate's slots are centimetres apart, and the snap is
 right). So the snap stands, and the demos are registered again by their contact regions started at the imagined
 goal, as with ``contact``: those that land within ``FLIPPED`` of it (the fit margin taken among them) follow the
-pool's candidates as alternatives, tried where none of those can be planned (extra["reregistered"] counts them).
+pool's candidates as fallbacks: alternatives tried only where none of those can be planned (extra["fallbacks"]
+counts them; the agent does not rank grasps by their reach, so an episode the pool's candidates serve runs as it
+would without them).
 """
 
 from __future__ import annotations
@@ -150,7 +152,7 @@ class DemoRefinedPolicy:
             near = [d for d in query(goal) if gap(d) <= FLIPPED]
             near = sorted(self._pool(near), key=distance) if near else []
             best.alternatives += near
-            best.extra["reregistered"] = len(near)
+            best.extra["fallbacks"] = len(near)
             best.seconds = imagined.seconds + time.perf_counter() - t0
         return self._averaged(best, xyz, np.asarray(current_tcp_pose, dtype=np.float64)) if self.average else best
 
