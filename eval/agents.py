@@ -118,7 +118,6 @@ class KeyframeAgent:
         def candidates(tcp: np.ndarray, im) -> tuple:
             return tcp, [x.pose for x in (im, *im.alternatives)], int(im.extra.get("fallbacks", 0))
 
-
         def imagine(stage: str, tcp: np.ndarray | None = None):
             # the executor may ask again (a corrective move); without new observations a second generation
             # would only resample the noise, so each stage is generated once for a grasp (with its candidates)

@@ -30,9 +30,9 @@ the wrong way round, so every candidate of the pool is wrong alike (the bottle p
 reach). It may as well be the imagination that is off (the plate's slots are centimetres apart, and the snap is
 right). So the snap stands, and the demos are registered again by their contact regions started at the imagined
 goal, as with ``contact``: those that land within ``FLIPPED`` of it (the fit margin taken among them) follow the
-pool's candidates as fallbacks: alternatives tried only where none of those can be planned (extra["fallbacks"]
-counts them; the agent does not rank grasps by their reach, so an episode the pool's candidates serve runs as it
-would without them).
+pool's candidates as fallbacks: alternatives tried only where none of those can be planned, and left out when the
+agent ranks the grasps by whether their preplace can be reached, so an episode the pool's candidates serve runs as
+it would without them (extra["fallbacks"] counts them).
 """
 
 from __future__ import annotations
