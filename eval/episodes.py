@@ -202,13 +202,30 @@ _worker: Optional[Episodes] = None
 _messages = None
 
 
+def _die_with_parent() -> None:
+    """On Linux, end this process when the evaluation that spawned it dies: killed (SIGKILL, or SIGTERM, which it does
+    not handle), it cannot stop its pool, whose workers would otherwise run on orphaned, for hours, reporting to no
+    one."""
+    import os
+    import signal
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+        if os.getppid() == 1:  # (it died before the request)
+            os._exit(1)
+
+
 def _worker_start(args, resolved: dict, messages) -> None:
-    """A worker process: Ctrl-C kept as in the main process, the policy's module loaded (a file of another project's
-    policy too, so its options unpickle), and the queue it reports to."""
+    """A worker process: ended with its evaluation (_die_with_parent), Ctrl-C kept as in the main process, the
+    policy's module loaded (a file of another project's policy too, so its options unpickle), and the queue it reports
+    to."""
     from ms_imagine.policies import policy_class
     from ms_imagine.usage import catch_interrupts
 
     global _worker, _messages
+    _die_with_parent()
     catch_interrupts()
     policy_class(args.policy)
     _worker, _messages = Episodes(args, resolved), messages
@@ -229,9 +246,12 @@ def run_in_processes(args, resolved: dict, units: list[Unit], on_message, missin
     import queue
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
+    from multiprocessing.managers import SyncManager
 
     ctx = multiprocessing.get_context("spawn")  # (no forked copies of a simulator or of torch's threads)
-    messages = ctx.Manager().Queue()
+    manager = SyncManager(ctx=ctx)
+    manager.start(_die_with_parent)  # (its server process too is left running where the evaluation is killed)
+    messages = manager.Queue()
     started: set = set()
 
     def drain() -> None:

@@ -1,7 +1,8 @@
 """`ms-imagine eval --num-procs`, `--ray` and `--resume`: the episodes of an evaluation dealt to worker processes, or
 to Ray tasks on a cluster, give the serial JSON episode by episode; an interrupted evaluation continues from its JSON
 to the uninterrupted one's, running only the episodes it lacks; a worker killed mid-episode has its episodes tried
-again, and an episode that kills its worker twice is recorded as errored. `demos generate --ray` records on the
+again, and an episode that kills its worker twice is recorded as errored; an evaluation killed outright takes its
+worker processes with it. `demos generate --ray` records on the
 cluster what --num-procs records here. The Ray tests run against a head they start on 127.0.0.1."""
 
 import json
@@ -125,6 +126,48 @@ def test_resume_after_ctrl_c_ends_with_the_uninterrupted_json(serial, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert f"{done} of 4 episodes were done; running {4 - done}" in out.stdout
     assert _episodes(path) == _episodes(serial) and not json.loads(path.read_text())["interrupted"]
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # (one that ended meanwhile)
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_killed_evaluation_takes_its_worker_processes_with_it(tmp_path):
+    """SIGKILL to `eval --num-procs 2` mid-episode: its two workers and the queue's server process end within
+    seconds instead of running on orphaned."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([CLI, *EXPERT, "--num-procs", "2", "--quiet", "--json", str(tmp_path / "killed.json")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while len(children := _children(proc.pid)) < 3 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+    assert len(children) >= 3, children  # the queue's server and two workers
+    time.sleep(5)  # (the workers at work: starting their simulators)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+    def running(pid: int) -> bool:
+        try:
+            return "zombie" not in Path(f"/proc/{pid}/status").read_text()
+        except OSError:  # (gone)
+            return False
+
+    deadline = time.time() + 30
+    while (alive := [p for p in children if running(p)]) and time.time() < deadline:
+        time.sleep(0.5)
+    assert not alive, alive
 
 
 @pytest.mark.parametrize("mode", ["once", "always"])
