@@ -157,7 +157,8 @@ def test_exec_config_rejects_unknown_options():
 
 def test_a_preplace_candidate_is_followed_by_the_place_candidate_that_continues_it():
     """The first preplace candidate cannot be planned; the second is a half-turn of the first (the other side of a
-    near-symmetric placement): the place executed with it is its own half-turned place, not the first place."""
+    near-symmetric placement): the place executed with it is its own half-turned place, not the first place. A
+    preplace reached from which the place cannot be planned gives way to the next one as well."""
     import numpy as np
     import sapien
 
@@ -196,6 +197,30 @@ def test_a_preplace_candidate_is_followed_by_the_place_candidate_that_continues_
     ex.cfg = ExecConfig(place_follows_preplace=True)
     _place_first_reachable(ex, Choices([pre_b, pre_a]), Choices([place_a, place_b]))
     assert ex.ran == (pre_b, place_b)
+
+    class PlaceFails(Executor):  # pre_a is reached, but the place cannot be planned from it
+        def place(self, preplace, place):
+            pre, pl = preplace(), place()
+            self.tried = getattr(self, "tried", []) + [pre]
+            if pre is pre_a or pl is place_a:
+                raise StageFailed("place")
+            self.ran = (pre, pl)
+
+    ex, chosen = PlaceFails(), {}
+    _place_first_reachable(ex, Choices([pre_a, pre_b]), Choices([place_a, place_b]), chosen)
+    assert ex.tried == [pre_a, pre_b] and ex.ran == (pre_b, place_b) and chosen == {"preplace": 1}
+    # none left: the place's failure is the one raised (not the later preplace's), at the last planned index
+
+    class ThenPreplaceFails(PlaceFails):
+        def place(self, preplace, place):
+            if preplace() is pre_b:
+                raise StageFailed("preplace")
+            super().place(preplace, place)
+
+    ex, chosen = ThenPreplaceFails(), {}
+    with pytest.raises(StageFailed) as failed:
+        _place_first_reachable(ex, Choices([pre_a, pre_b]), Choices([place_a, place_b]), chosen)
+    assert failed.value.stage == "place" and chosen == {"preplace": 0}
 
 
 def test_a_grasp_whose_preplace_cannot_be_reached_gives_way_before_the_arm_moves():

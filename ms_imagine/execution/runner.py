@@ -9,8 +9,8 @@ calls ``base.set_cycle(k)``, asks ``decide(k)`` (which may observe the scene: it
 planned), builds a fresh executor around the cycle's placement and runs pick, then the place stage the task's
 ``EXEC_CONFIG.place_motion`` names, then ``wait_for_rest``. A pose may be a pose, a callable evaluated when the arm
 gets there, or :class:`Choices` (candidates, best first): a grasp whose pre-pick or pick cannot be planned gives way to
-its 180-degree twin (``grasp_twins``) and then to the next candidate, and a preplace that cannot be planned to the
-next preplace candidate. Before the pick, where the preplace can say where it would go for each grasp
+its 180-degree twin (``grasp_twins``) and then to the next candidate, and a preplace that cannot be planned, or one
+from which the place cannot be, to the next preplace candidate. Before the pick, where the preplace can say where it would go for each grasp
 (``Choices.for_grasp``), a grasp from which no preplace candidate can be reached gives way to one from which one can
 (``ExecConfig.rank_by_reach``). A stage that still cannot be planned ends the episode: the result's ``failed_stage``
 names it (suffixed "_k" after cycle 0); an exception inside the planner does the same as "error: ...". Nothing
@@ -135,14 +135,17 @@ def _follow_preplace(place: Choices, preplace: sapien.Pose) -> None:
 
 def _place_first_reachable(ex: KeyframeExecutor, preplace, place, chosen: Optional[dict] = None,
                            key: str = "preplace") -> None:
-    """ex.place, trying the next preplace candidate while the preplace pose cannot be planned, each with the place
+    """ex.place, trying the next preplace candidate while the preplace pose cannot be planned, or the place cannot be
+    from it (nothing moves on from the preplace then, so the arm goes to the next one from there), each with the place
     candidate that continues it (_follow_preplace; the first too with cfg.place_follows_preplace). chosen[key]: the
-    index of the preplace candidate planned, None while none could be."""
+    index of the last preplace candidate planned, None while none could be. The failure raised is a place's where one
+    was reached."""
     choices = preplace if isinstance(preplace, Choices) else None
     chosen = {} if chosen is None else chosen
     chosen[key] = None
     if ex.cfg.place_follows_preplace and choices is not None and isinstance(place, Choices):
         _follow_preplace(place, to_sapien(choices()))
+    place_failure = None
     while True:
         try:
             ex.place(preplace, place)
@@ -151,9 +154,10 @@ def _place_first_reachable(ex: KeyframeExecutor, preplace, place, chosen: Option
         except StageFailed as f:
             if f.stage != "preplace":
                 chosen[key] = choices.index if choices is not None else 0  # (planned; a later stage failed)
-                raise
-            if choices is None or not choices.advance():
-                raise
+            if f.stage == "place":
+                place_failure = f
+            if f.stage not in ("preplace", "place") or choices is None or not choices.advance():
+                raise (place_failure or f) from None
             if isinstance(place, Choices):
                 _follow_preplace(place, to_sapien(choices()))
 
