@@ -38,7 +38,7 @@ from typing import Annotated, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.usage import INTERRUPTED, UsageError, at_least, choice, input_files, output_file, run
+from ms_imagine.usage import UsageError, interrupted_status, at_least, choice, input_files, output_file, run
 
 # A restored first frame may differ from the recording by float noise only; anything larger means the task
 # (geometry, randomisation) changed since the demo was recorded.
@@ -311,7 +311,7 @@ def main(args: Args) -> int:
     if stats["interrupted"]:
         print("interrupted: " + (f"wrote {args.out} with the {stats['episodes']} episodes converted so far"
                                   if stats["samples"] else "nothing converted, nothing written"), file=sys.stderr)
-        return INTERRUPTED
+        return interrupted_status()
     rate = 60 * stats["samples"] / max(stats["seconds"], 1e-9)
     print(f"wrote {args.out}: {stats['samples']} samples from {stats['episodes']} episodes "
           f"in {stats['seconds']:.1f} s ({rate:.0f} samples/min)")

@@ -35,8 +35,8 @@ from typing import Annotated, Optional
 import numpy as np
 import tyro
 
-from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, catch_interrupts, choice, file_name, output_dir,
-                              raise_if_interrupted, run, seed_range)
+from ms_imagine.usage import (UsageError, at_least, catch_interrupts, choice, file_name, interrupted_status,
+                              output_dir, raise_if_interrupted, run, seed_range, terminated)
 
 SOURCE_TYPE = "motionplanning"
 SOURCE_DESC = "ms-imagine key-frame expert: ground-truth key-frame poses executed with mplib (ms_imagine.execution)"
@@ -90,17 +90,22 @@ def check_env_id(env_id: str) -> str:
 
 @contextlib.contextmanager
 def _deferred_interrupt():
-    """Ctrl-C inside the block takes effect at its end, so an episode is written with its json record or not at all."""
+    """Ctrl-C (or SIGTERM) inside the block takes effect at its end, so an episode is written with its json record or
+    not at all."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     got = []
-    old = signal.signal(signal.SIGINT, lambda *a: got.append(a))
+    old = {sig: signal.signal(sig, lambda *a: got.append(a)) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     if got:
+        handler = old[got[0][0]]
+        if callable(handler):  # the handler it would have met (catch_interrupts' records which signal it was)
+            handler(*got[0])
         raise KeyboardInterrupt
 
 
@@ -315,8 +320,11 @@ def main(args: Args) -> int:
                 pending = pool.map_async(_record_star, jobs)
                 try:
                     stats = pending.get()
-                except KeyboardInterrupt:  # the workers got it too: they write what they finished and return
+                except KeyboardInterrupt:  # the workers got it too (Ctrl-C): they write what they finished and return
                     interrupted = True
+                    if terminated():  # SIGTERM came to this process alone: pass it on
+                        for process in pool._pool:
+                            process.terminate()
                     stats = pending.get(timeout=300)
         interrupted = interrupted or any(s["interrupted"] for s in stats)
         kept = sum(s["kept"] for s in stats)
@@ -327,7 +335,7 @@ def main(args: Args) -> int:
         if kept == 0:
             if interrupted:
                 print(f"interrupted: no demo finished; {h5} left as it was", file=sys.stderr)
-                return INTERRUPTED
+                return interrupted_status()
             print(f"error: {env_id}: the expert failed on every seed tried ({failed}); nothing written",
                   file=sys.stderr)
             return 1
@@ -352,7 +360,7 @@ def main(args: Args) -> int:
     print(f"wrote {h5}\n      {js}" + (" (appended)" if args.append and exists else ""))
     if interrupted:
         print(f"interrupted: kept the {kept} demos finished", file=sys.stderr)
-        return INTERRUPTED
+        return interrupted_status()
     if kept < args.num_demos:
         print(f"warning: only {kept} of {args.num_demos} demos (gave up after {failed} failures)", file=sys.stderr)
         return 1

@@ -24,7 +24,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ms_imagine.usage import raise_if_interrupted
+from ms_imagine.usage import raise_if_interrupted, terminated
 
 FINAL_HOLD_STEPS = 10  # steps held after the agent's last key-frame, before success_at_end is read
 DIED_TWICE = "its worker died, and again when it was tried once more"
@@ -203,16 +203,16 @@ _messages = None
 
 
 def _die_with_parent() -> None:
-    """On Linux, end this process when the evaluation that spawned it dies: killed (SIGKILL, or SIGTERM, which it does
-    not handle), it cannot stop its pool, whose workers would otherwise run on orphaned, for hours, reporting to no
-    one."""
+    """On Linux, end this process when the evaluation that spawned it dies: killed outright (SIGKILL), it cannot stop
+    its pool, whose workers would otherwise run on orphaned, for hours, reporting to no one. SIGKILL: with the
+    evaluation gone there is nothing left to report to."""
     import os
     import signal
 
     if sys.platform.startswith("linux"):
         import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
         if os.getppid() == 1:  # (it died before the request)
             os._exit(1)
 
@@ -282,7 +282,10 @@ def run_in_processes(args, resolved: dict, units: list[Unit], on_message, missin
                                 return True, []
                         except BrokenProcessPool:
                             broken.append(unit)
-            except KeyboardInterrupt:  # the workers had it too: they report the episodes they finished
+            except KeyboardInterrupt:  # the workers had it too (Ctrl-C): they report the episodes they finished
+                if terminated():  # SIGTERM came to this process alone: pass it on (each worker handles it once)
+                    for process in list(pool._processes.values()):
+                        process.terminate()
                 for f in futures:
                     try:
                         f.result(timeout=120)

@@ -34,7 +34,7 @@ from typing import Annotated, Generic, Optional, TypeVar
 import numpy as np
 import tyro
 
-from ms_imagine.usage import (INTERRUPTED, UsageError, at_least, choice, output_dir, output_file,
+from ms_imagine.usage import (UsageError, interrupted_status, at_least, choice, output_dir, output_file,
                               seed_range, write_json)
 
 TEST_SEED = 10_000  # demos are generated from seed 0 upwards; evaluation seeds start here
@@ -411,7 +411,7 @@ def main(args: Args) -> int:
             found = len(list((Path(root) / env_id).glob(pattern)))
             if found:
                 print(f"{label}: {Path(root) / env_id}/ ({found} {pattern[2:]})")
-    return INTERRUPTED if interrupted else 0
+    return interrupted_status() if interrupted else 0
 
 
 if __name__ == "__main__":

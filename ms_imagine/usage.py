@@ -1,5 +1,6 @@
 """How every command treats its user: arguments checked before any work, one line and exit 2 for a mistake, exit
-130 for Ctrl-C (after the command has kept what it finished), nothing left behind by a run that did not succeed.
+130 for Ctrl-C and 143 for SIGTERM (after the command has kept what it finished), nothing left behind by a run that
+did not succeed.
 
     def main(args: Args) -> int:
         usage.at_least("--num-demos", args.num_demos, 1)
@@ -39,9 +40,10 @@ from typing import Callable, Iterable, Optional
 
 __all__ = ["UsageError", "INTERRUPTED", "STDOUT_CLOSED", "SEED_MAX", "at_least", "seed_range", "choice",
            "did_you_mean", "flags", "torch_device", "file_name", "input_file", "input_files", "file_key", "output_file",
-           "output_dir", "not_an_input", "write_json", "run", "cli_args", "catch_interrupts", "raise_if_interrupted"]
+           "output_dir", "not_an_input", "write_json", "run", "cli_args", "catch_interrupts", "raise_if_interrupted",
+           "interrupted_status", "terminated"]
 
-INTERRUPTED = 130  # the shell's exit status for SIGINT
+INTERRUPTED = 130  # the shell's exit status for SIGINT (143 for SIGTERM: interrupted_status)
 STDOUT_CLOSED = 141  # the shell's for SIGPIPE: the reader of stdout went away
 SEED_MAX = 2**32 - 1  # numpy's RandomState (ManiSkill's episode seeding) takes 0 .. 2**32 - 1
 
@@ -51,7 +53,13 @@ _stdout_closed = threading.Event()
 _created: list[Path] = []  # folders the checks created (the top-most new one each time)
 
 
-def _on_sigint(signum, frame):
+_signal_received = [signal.SIGINT]  # the signal that interrupted the command (the exit status says which)
+
+
+def _on_interrupt(signum, frame):
+    if signum == signal.SIGTERM and _interrupted.is_set():
+        return  # (one termination: sent to the process group and passed on to the workers as well)
+    _signal_received[0] = signum
     _interrupted.set()
     raise KeyboardInterrupt
 
@@ -59,9 +67,25 @@ def _on_sigint(signum, frame):
 def catch_interrupts() -> None:
     """Make Ctrl-C impossible to lose in this process (main thread; where SIGINT is not ignored): it is recorded
     before its KeyboardInterrupt is raised. Python drops an exception raised inside a finaliser, and SAPIEN's
-    Scene.__del__ runs on every reconfiguring reset, so without the record a Ctrl-C landing there does nothing."""
-    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        signal.signal(signal.SIGINT, _on_sigint)
+    Scene.__del__ runs on every reconfiguring reset, so without the record a Ctrl-C landing there does nothing.
+    SIGTERM (``kill``, ``timeout``, a batch scheduler's end of a job) is handled the same way, where it is not
+    handled already: the command keeps what it finished and exits 143 (:func:`interrupted_status`)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_interrupt)
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _on_interrupt)
+
+
+def terminated() -> bool:
+    """Whether SIGTERM, not Ctrl-C, interrupted the command: then only this process had it (the workers did not)."""
+    return _interrupted.is_set() and _signal_received[0] == signal.SIGTERM
+
+
+def interrupted_status() -> int:
+    """The exit status of an interrupted command, the shell's for the signal: 130 for Ctrl-C, 143 for SIGTERM."""
+    return 128 + int(_signal_received[0])
 
 
 def raise_if_interrupted() -> None:
@@ -393,7 +417,7 @@ def run(args_cls, main: Callable, argv: Optional[list[str]] = None, prog: Option
     except KeyboardInterrupt:
         if not stdout_closed():
             print("\ninterrupted", file=sys.stderr)
-        status = INTERRUPTED
+        status = interrupted_status()
     except SystemExit as e:  # tyro's --help (0) and the parse errors it still reports itself
         status = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     finally:

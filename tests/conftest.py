@@ -26,12 +26,15 @@ def phone_training_set(phone_demos, tmp_path_factory):
     return out
 
 
-def interrupt_when(argv: list, phrase: str, timeout: float = 300) -> tuple[int, str]:
-    """Run the command ``argv``, send it Ctrl-C (SIGINT) once ``phrase`` appears on its stderr (a progress bar), and
-    return (its exit status, its stderr)."""
+def interrupt_when(argv: list, phrase: str, timeout: float = 300, sig=None, on_signal=None) -> tuple[int, str]:
+    """Run the command ``argv``, send it Ctrl-C (SIGINT; or the signal ``sig``) once ``phrase`` appears on its
+    stderr (a progress bar), and return (its exit status, its stderr). ``on_signal(pid)`` runs right before the
+    signal is sent."""
     import signal
     import subprocess
     import threading
+
+    sig = signal.SIGINT if sig is None else sig
 
     proc = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
@@ -48,7 +51,9 @@ def interrupt_when(argv: list, phrase: str, timeout: float = 300) -> tuple[int, 
     reader.start()
     try:
         assert seen.wait(timeout=timeout), f"no {phrase!r} in {timeout} s: " + "".join(err)[-2000:]
-        proc.send_signal(signal.SIGINT)
+        if on_signal is not None:
+            on_signal(proc.pid)
+        proc.send_signal(sig)
         proc.wait(timeout=120)
     finally:
         if proc.poll() is None:

@@ -141,6 +141,13 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _running(pid: int) -> bool:
+    try:
+        return "zombie" not in Path(f"/proc/{pid}/status").read_text()
+    except OSError:  # (gone)
+        return False
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
 def test_a_killed_evaluation_takes_its_worker_processes_with_it(tmp_path):
     """SIGKILL to `eval --num-procs 2` mid-episode: its two workers and the queue's server process end within
@@ -158,16 +165,36 @@ def test_a_killed_evaluation_takes_its_worker_processes_with_it(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
 
-    def running(pid: int) -> bool:
-        try:
-            return "zombie" not in Path(f"/proc/{pid}/status").read_text()
-        except OSError:  # (gone)
-            return False
-
     deadline = time.time() + 30
-    while (alive := [p for p in children if running(p)]) and time.time() < deadline:
+    while (alive := [p for p in children if _running(p)]) and time.time() < deadline:
         time.sleep(0.5)
     assert not alive, alive
+
+
+def test_sigterm_keeps_the_finished_episodes_and_ends_the_workers(serial, tmp_path):
+    """SIGTERM to `eval --num-procs 2` alone (as `kill`, `timeout` or a batch scheduler sends it), once the first
+    seed's two runs are done: the JSON keeps the episodes finished, marked interrupted, the status is 143, the
+    workers and the queue's server end with it, and --resume completes it to the uninterrupted JSON."""
+    import signal
+    import time
+
+    from tests.conftest import interrupt_when
+
+    path = tmp_path / "terminated.json"
+    children: list[int] = []
+    status, err = interrupt_when([CLI, *EXPERT, "--num-procs", "2", "--json", path], "| 2/4", sig=signal.SIGTERM,
+                                 on_signal=lambda pid: children.extend(_children(pid)))
+    assert status == 143, err[-2000:]
+    assert len(children) >= 3, children  # the queue's server and two workers
+    cut = json.loads(path.read_text())
+    assert cut["interrupted"] and 2 <= len(cut["episodes"]) < 4
+    deadline = time.time() + 30
+    while (alive := [p for p in children if _running(p)]) and time.time() < deadline:
+        time.sleep(0.5)
+    assert not alive, alive
+    out = _run(*EXPERT, "--resume", "--quiet", "--json", path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert _episodes(path) == _episodes(serial)
 
 
 @pytest.mark.parametrize("mode", ["once", "always"])
