@@ -199,6 +199,10 @@ class ImagineTaskEnv(BaseEnv):
     """whether the placement's parts move from one episode to the next (a mug tree's branches): a policy that reuses
     a demo's place then registers the part where the demo's object went, not the whole placement (eval's
     --refine-contact auto)"""
+    GRASP_SETTLES: bool = False
+    """whether the held object turns in the hand as the fingers close, enough to miss the place (a mug by its handle):
+    a policy that reuses a demo's place then plans it for the object settled as the demo's did (eval's
+    --grasp-settle auto, where the demo set records how its grasps settled)"""
     EXEC_CONFIG: ExecConfig = ExecConfig()
     """how the key-frames are executed (ms_imagine.execution), for the expert and every agent alike"""
 

@@ -108,6 +108,7 @@ class MugTreeEnv(RealRobotTaskEnv):
     PAPER = {"imagine": {10: 80.0}, "stages": {"pick": 100.0, "place": 80.0}}  # place: of the picks
     MODELS = "real_robot"
     PLACEMENT_VARIES = True  # 3-6 branches at random heights and turns
+    GRASP_SETTLES = True  # the mug turns 3-9 deg in the hand as the fingers close on its handle
     # the released mug swings on the branch: hold, then wait (at most 60 more steps) until it rests; the place
     # threads the handle along the branch its preplace lines up with
     EXEC_CONFIG = dataclasses.replace(RealRobotTaskEnv.EXEC_CONFIG, hold_steps=40, rest_max_steps=60,

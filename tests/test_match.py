@@ -442,15 +442,23 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
     assert ImaginePolicy.resolve(ImagineOptions(), "MugTree-v1").refine_contact == "on"
     assert ImaginePolicy.resolve(ImagineOptions(refine="none"), "MugTree-v1").refine_contact == "off"
     # with --refine auto the refinement's options apply where it refines: so -e all takes them as -e ID does
-    assert resolve(refine_average=True).refine_average and resolve(grasp_settle=True).grasp_settle
-    unrefined = ImaginePolicy.resolve(ImagineOptions(refine_average=True, grasp_settle=True, refine_contact="on"),
+    assert resolve(refine_average=True).refine_average and resolve(grasp_settle="on").grasp_settle == "on"
+    unrefined = ImaginePolicy.resolve(ImagineOptions(refine_average=True, grasp_settle="on", refine_contact="on"),
                                       "PickPart-v1")
-    assert unrefined.refine == "none" and not unrefined.refine_average and not unrefined.grasp_settle
+    assert unrefined.refine == "none" and not unrefined.refine_average and unrefined.grasp_settle == "off"
     assert unrefined.refine_contact == "off"
     with pytest.raises(UsageError, match="--grasp-settle is for --refine demos; this is --refine none"):
-        resolve(refine="none", grasp_settle=True)
+        resolve(refine="none", grasp_settle="on")
     with pytest.raises(UsageError, match="--grasp-settle is for a place planned from the first observation"):
-        resolve(grasp_settle=True, reobserve=True)
+        resolve(grasp_settle="on", reobserve=True)
+    # the settled grasp is on by default where the task's objects turn in the hand and its demos record how (the mug
+    # tree, whose shipped demos have held poses), off elsewhere, with --reobserve and unrefined
+    assert resolve().grasp_settle == "off"
+    mug = ImaginePolicy.resolve(ImagineOptions(), "MugTree-v1")
+    assert mug.grasp_settle == "on" and ImaginePolicy.label(mug) == "imagine+demos+settle"
+    assert ImaginePolicy.resolve(ImagineOptions(grasp_settle="off"), "MugTree-v1").grasp_settle == "off"
+    assert ImaginePolicy.resolve(ImagineOptions(reobserve=True), "MugTree-v1").grasp_settle == "off"
+    assert ImaginePolicy.resolve(ImagineOptions(refine="none"), "MugTree-v1").grasp_settle == "off"
     with pytest.raises(UsageError, match="--demos .*no such file"):
         R.main(R.make_args(env_id="PhoneOnBase-v1", refine="demos", demos=str(tmp_path / "x.h5"), quiet=True))
 
@@ -576,7 +584,7 @@ def test_the_settling_of_a_demo_episode_goes_with_its_grasp_and_a_set_without_it
     assert "records no grasp settling" in settling_warnings(MatchPolicy(episode(0, False)), "E-v1")[0]
     env = SimpleNamespace(unwrapped=SimpleNamespace(spec=SimpleNamespace(id="E-v1")))
     unsettled = MatchPolicy(episode(0, False))
-    assert MatchPolicyRun(unsettled, MatchOptions(grasp_settle=True)).warnings(env)  # the policy warns ...
+    assert MatchPolicyRun(unsettled, MatchOptions(grasp_settle="on")).warnings(env)  # the policy warns ...
     assert MatchPolicyRun(unsettled, MatchOptions()).warnings(env) == []  # ... only where it would settle
 
 

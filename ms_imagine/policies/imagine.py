@@ -22,7 +22,8 @@ from ms_imagine.usage import UsageError, at_least
 from .base import Keyframe, KeyframePolicy
 from .loading import SHORTLIST
 
-__all__ = ["ImagineOptions", "ImaginePolicy", "ModelPolicy", "model_folder", "model_files", "flow_steps_of"]
+__all__ = ["ImagineOptions", "ImaginePolicy", "ModelPolicy", "model_folder", "model_files", "flow_steps_of",
+           "task_refine_defaults"]
 
 
 @dataclass
@@ -42,7 +43,7 @@ class ImagineOptions:
     to turns about an axis of symmetry)"""
     refine_average: bool = False
     """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged
-    frame); with --refine auto, on the tasks it refines (as --refine-metric and --grasp-settle)"""
+    frame); with --refine auto, on the tasks it refines (as --refine-metric and --grasp-settle on)"""
     refine_contact: Literal["auto", "on", "off"] = "auto"
     """--refine demos: on: register each demo's placement by its contact region (its points near where its object
     went), started where the imagination puts the object, not as a whole; auto: on for the tasks whose placement's
@@ -58,10 +59,27 @@ class ImagineOptions:
     planned"""
     reobserve: bool = False
     """render again after the grasp and plan the place from the object as held"""
-    grasp_settle: bool = False
-    """--refine demos (without --reobserve): plan the place for the object settled in the hand as the grasp's demos'
-    objects did when their fingers closed (where they settled differently, one render after the lift tells which
-    way); default: held rigidly as it lay"""
+    grasp_settle: Literal["auto", "on", "off"] = "auto"
+    """--refine demos (without --reobserve): on: plan the place for the object settled in the hand as the grasp's
+    demos' objects did when their fingers closed (where they settled differently, one render after the lift tells
+    which way); off: for the object held rigidly as it lay; auto: on for the tasks whose objects turn in the hand
+    (the mug tree: the task's GRASP_SETTLES) where the demo set records how its grasps settled"""
+
+
+def task_refine_defaults(options, env_id: str, demo_set) -> dict:
+    """The refinement's options a task decides where they are left to it (auto): the contact registration where its
+    placement varies (PLACEMENT_VARIES), the settled grasp where its objects turn in the hand (GRASP_SETTLES) and the
+    demo set records how they did, and not with --reobserve (which sees the object as held)."""
+    from ms_imagine.tasks.registry import task_class
+
+    from .loading import settles_by_default
+
+    out = {}
+    if options.refine_contact == "auto":
+        out["refine_contact"] = "on" if getattr(task_class(env_id), "PLACEMENT_VARIES", False) else "off"
+    if options.grasp_settle == "auto":
+        out["grasp_settle"] = "on" if settles_by_default(env_id, demo_set) and not options.reobserve else "off"
+    return out
 
 
 def model_folder(checkpoint: Optional[str], env_id: str, policy: str) -> str:
@@ -124,7 +142,7 @@ class ModelPolicy(KeyframePolicy):
     def __init__(self, model, options):
         self.model, self.options = model, options
         self.reobserve = options.reobserve
-        self.grasp_settle = getattr(options, "grasp_settle", False)
+        self.grasp_settle = getattr(options, "grasp_settle", "off") == "on"
         self.kinds = model.kinds
 
     @classmethod
@@ -192,25 +210,22 @@ class ImaginePolicy(ModelPolicy):
             if demos is None:
                 raise UsageError(f"--refine demos needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{folder} has no {SHIPPED_DEMOS} beside its models")
-            check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
-            if options.refine_contact == "auto":
-                from ms_imagine.tasks.registry import task_class
-
-                varies = getattr(task_class(env_id), "PLACEMENT_VARIES", False)
-                options = dataclasses.replace(options, refine_contact="on" if varies else "off")
+            demo_set = demo_policy("--demos", demos)
+            check_demos_cover("--demos", demos, demo_set, [env_id])
+            options = dataclasses.replace(options, **task_refine_defaults(options, env_id, demo_set))
         elif options.refine == "auto":  # the refinement's options apply where auto refines; here it does not
-            options = dataclasses.replace(options, refine_metric="pose", refine_average=False, grasp_settle=False,
+            options = dataclasses.replace(options, refine_metric="pose", refine_average=False, grasp_settle="off",
                                           shortlist=SHORTLIST, refine_contact="off")
         else:
             for flag, given in (("--demos", demos is not None), ("--refine-metric", options.refine_metric != "pose"),
                                 ("--refine-average", options.refine_average),
                                 ("--refine-contact", options.refine_contact != "auto"),
                                 ("--shortlist", options.shortlist != SHORTLIST),
-                                ("--grasp-settle", options.grasp_settle)):
+                                ("--grasp-settle", options.grasp_settle != "auto")):
                 if given:
                     raise UsageError(f"{flag} is for --refine demos; this is --refine {refine}")
-            options = dataclasses.replace(options, refine_contact="off")
-        if options.grasp_settle and options.reobserve:
+            options = dataclasses.replace(options, refine_contact="off", grasp_settle="off")
+        if options.grasp_settle == "on" and options.reobserve:
             raise UsageError("--grasp-settle is for a place planned from the first observation; --reobserve sees the "
                              "object as held")
         return dataclasses.replace(options, checkpoint=folder, refine=refine, demos=demos, flow_steps=steps)
@@ -224,7 +239,7 @@ class ImaginePolicy(ModelPolicy):
         parts = ["imagine"] + ([options.refine] if options.refine != "none" else [])
         # (the shortlist and the contact registration, a task's own default, are in the JSON's options, not here)
         parts += [name for name, on in (("chamfer", options.refine_metric != "pose"),
-                                        ("average", options.refine_average), ("settle", options.grasp_settle),
+                                        ("average", options.refine_average), ("settle", options.grasp_settle == "on"),
                                         ("reobserve", options.reobserve)) if on]
         return "+".join(parts)
 
@@ -233,7 +248,7 @@ class ImaginePolicy(ModelPolicy):
         design = design_of(options.checkpoint) if options.checkpoint is not None else []
         trained = (" with " + " and ".join(design)) if design else ""
         how = {"none": "", "icp": ", ICP-refined", "demos": ", refined by the demos"}[options.refine]
-        more = [name for name, on in (("averaged", options.refine_average), ("settled", options.grasp_settle),
+        more = [name for name, on in (("averaged", options.refine_average), ("settled", options.grasp_settle == "on"),
                                       ("re-observed", options.reobserve)) if on]
         extra = (", " + " and ".join(more)) if more else ""
         return f"Imagination Policy{trained}{how}{extra} (ms-imagine)"

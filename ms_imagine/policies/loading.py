@@ -132,6 +132,14 @@ def check_demos_cover(flag: str, path: str, demos, env_ids) -> None:
                          f"give a training set with demos of every task evaluated")
 
 
+def settles_by_default(env_id: str, demos) -> bool:
+    """--grasp-settle auto: whether the task's objects turn in the hand (its GRASP_SETTLES) and the demo set
+    (a MatchPolicy) records how its grasps settled."""
+    from ms_imagine.tasks.registry import task_class
+
+    return bool(getattr(task_class(env_id), "GRASP_SETTLES", False)) and demos.knows_settling(env_id)
+
+
 def settling_warnings(demos, env_id: str) -> list[str]:
     """A warning where a place planned for the settled grasp cannot be: the demo set records no settling of the task."""
     if demos.knows_settling(env_id):

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 
@@ -30,10 +30,11 @@ class MatchOptions:
     """register only the K demos (of the key-frame's kind and text) whose clouds' shapes are nearest the observed
     ones (their distributions of point distances), so a decision costs K registrations however many demos there are;
     0: every demo"""
-    grasp_settle: bool = False
-    """plan the place for the object settled in the hand as the grasp's demo's object did when its fingers closed
-    (where the candidates' demos settled differently, one render after the lift tells which way); default: held
-    rigidly as it lay"""
+    grasp_settle: Literal["auto", "on", "off"] = "auto"
+    """on: plan the place for the object settled in the hand as the grasp's demo's object did when its fingers
+    closed (where the candidates' demos settled differently, one render after the lift tells which way); off: for
+    the object held rigidly as it lay; auto: on for the tasks whose objects turn in the hand (the task's
+    GRASP_SETTLES) where the demo set records how its grasps settled"""
 
 
 class MatchPolicyRun(KeyframePolicy):
@@ -44,11 +45,11 @@ class MatchPolicyRun(KeyframePolicy):
 
     def __init__(self, demos, options: MatchOptions):
         self.demos, self.options = demos, options
-        self.grasp_settle = options.grasp_settle
+        self.grasp_settle = options.grasp_settle == "on"
 
     @classmethod
     def resolve(cls, options: MatchOptions, env_id: str) -> MatchOptions:
-        from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy, shipped_models
+        from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy, settles_by_default, shipped_models
 
         at_least("--candidates", options.candidates, 1)
         at_least("--shortlist", options.shortlist, 0)
@@ -60,7 +61,10 @@ class MatchPolicyRun(KeyframePolicy):
                 raise UsageError(f"--policy match needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{env_id} ships no demo set")
             demos = str(shipped)
-        check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
+        demo_set = demo_policy("--demos", demos)
+        check_demos_cover("--demos", demos, demo_set, [env_id])
+        if options.grasp_settle == "auto":
+            options = dataclasses.replace(options, grasp_settle="on" if settles_by_default(env_id, demo_set) else "off")
         return dataclasses.replace(options, demos=demos)
 
     @classmethod
@@ -69,11 +73,11 @@ class MatchPolicyRun(KeyframePolicy):
 
     @classmethod
     def label(cls, options: MatchOptions) -> str:
-        return "match+settle" if options.grasp_settle else "match"
+        return "match+settle" if options.grasp_settle == "on" else "match"
 
     @classmethod
     def title(cls, options: MatchOptions) -> str:
-        return "match policy" + (", settled" if options.grasp_settle else "") + " (ms-imagine)"
+        return "match policy" + (", settled" if options.grasp_settle == "on" else "") + " (ms-imagine)"
 
     @classmethod
     def create(cls, options: MatchOptions, env_id: str, seed: int) -> "MatchPolicyRun":
