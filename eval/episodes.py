@@ -53,6 +53,14 @@ def make_env(env_id: str, camera_size: int, video_size: Optional[int] = None):
                     camera_size=camera_size, **(video if video_size else {}))
 
 
+def time_limit(env_id: str) -> int:
+    """The steps an episode of ``env_id`` has to succeed in: its registered max_episode_steps (the env made by
+    gym.make carries no spec of its own here, so it is read from the registry)."""
+    import gymnasium as gym
+
+    return gym.spec(env_id).max_episode_steps or 10**9
+
+
 def image_root(args) -> Optional[str]:
     """Where the imagination pictures go: --image-dir, else beside the videos or the JSON."""
     return args.image_dir or args.video_dir or (str(Path(args.json).parent) if args.json else None)
@@ -89,6 +97,7 @@ def run_episode(env, log, agent, seed: int, max_steps: int, image_path: Optional
     succ = log.successes[: max_steps + 1]
     info = env.unwrapped.evaluate()
     ep = dict(seed=seed, success_once=bool(any(succ)), success_at_end=bool(succ[-1]) if succ else False,
+              success_step=next((i for i, ok in enumerate(succ) if ok), None),
               episode_len=min(log.steps, max_steps), wall_s=round(time.time() - t0, 3),
               failed_stage=failed_stage, error=error, instruction=env.unwrapped.instruction[0],
               **_stage_metrics({k: v for k, v in info.items()}))
@@ -163,7 +172,7 @@ class Episodes:
         images = image_root(args)
         try:
             self._open(unit.env_id)
-            max_steps = self.env.unwrapped.spec.max_episode_steps or 10**9
+            max_steps = time_limit(unit.env_id)
             for r in unit.runs:
                 policy, agent = self._agent(unit.env_id, r)
                 if r == 0 and unit.episode == 0:

@@ -42,7 +42,38 @@ def test_expert_evaluation_one_episode(env_id, tmp_path, capsys):
     import gymnasium as gym
 
     assert 0 < ep["episode_len"] <= gym.spec(env_id).max_episode_steps  # within the task's time limit
+    assert 0 < ep["success_step"] <= ep["episode_len"]
     assert "success_once: 1.0000" in capsys.readouterr().out
+
+
+LATE = '''
+from ms_imagine.eval.episodes import _hold_action, time_limit
+from ms_imagine.policies.expert import ExpertPolicy
+
+
+class LateExpert(ExpertPolicy):
+    """The expert, after holding still for the task's whole time limit: it succeeds too late."""
+    name = "late-expert"
+
+    def run_episode(self, env):
+        for _ in range(time_limit("PhoneOnBase-v1")):
+            env.step(_hold_action(env))
+        return super().run_episode(env)
+'''
+
+
+def test_a_success_after_the_time_limit_does_not_count(tmp_path):
+    """An episode has the task's max_episode_steps to succeed in (PhoneOnBase-v1: 400): the expert started after
+    them places the phone, but too late; the episode is recorded at the limit."""
+    from ms_imagine.eval.episodes import time_limit
+
+    policy = tmp_path / "late.py"
+    policy.write_text(LATE)
+    assert R.main(_args(tmp_path, env_id="PhoneOnBase-v1", policy=f"{policy}:LateExpert")) == 0
+    (ep,) = json.loads((tmp_path / "out.json").read_text())["episodes"]
+    assert time_limit("PhoneOnBase-v1") == 400
+    assert not ep["success_once"] and ep["success_step"] is None and ep["episode_len"] == 400
+    assert ep["keyframe_steps"]["place"] > 400  # (it did place the phone, after the limit)
 
 
 def test_an_aimed_expert_holds_the_object_as_far_off_as_asked(tmp_path):
