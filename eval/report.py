@@ -15,6 +15,7 @@ The report prints every table its inputs cover:
   counts it: its overall rate is the product), overall, and the key-frame expert as the oracle;
 - ``articulated``: the microwave's grasp (the handle held after the pick) and open (success), and the oracle;
 - ``pick-part``: the pick-part ablation's min / mean / max errors;
+- ``late``: the successes recorded past their task's time limit (JSONs written before eval read it);
 - ``detail NAME``: one evaluation task by task (successes, the standard error over the runs and the binomial one over
   the episodes, episode length, wall time, how the failures ended, the paper's figure);
 - ``causes NAME``: its failures by cause (a key-frame not planned, dropped, an error, executed and missed), with the
@@ -429,12 +430,42 @@ def _pick_part_table(pickpart: dict[str, dict]) -> Optional[str]:
     return "\n".join(lines)
 
 
+def late_table(evals: list[Evaluation]) -> Optional[str]:
+    """The successes recorded past their task's time limit (max_episode_steps), by evaluation and task: JSONs
+    written before eval read the limit, which counted a success at any step. "after it": a key-frame was reached
+    after the limit, so the success came after it too; "may be": the episode ran past the limit, and whether it
+    succeeded before is not recorded (eval now records ``success_step``). The last column drops the first kind.
+    None where every success came within the limit."""
+    from ms_imagine.eval.paper import short_name
+    from ms_imagine.registration import declared_tasks
+
+    limits = {env_id: task.max_episode_steps for env_id, task in declared_tasks().items()}
+    lines = []
+    for e in evals:
+        for t in e.tasks:
+            limit, eps = limits.get(t["env_id"]), t.get("episodes") or []
+            won = [ep for ep in eps if ep.get("success_once")]
+            over = [ep for ep in won if limit and ep.get("episode_len", 0) > limit]
+            if not over:
+                continue
+            late = [ep for ep in over if max((ep.get("keyframe_steps") or {}).values(), default=0) > limit]
+            lines.append(f"| {e.name} | {short_name(t['env_id'])} | {limit} | {len(won)}/{len(eps)} | {len(late)} | "
+                         f"{len(over) - len(late)} | {100 * t['success_once']:.1f} | "
+                         f"{100 * (len(won) - len(late)) / len(eps):.1f} |")
+    if not lines:
+        return None
+    head = ("| evaluation | task | time limit (steps) | successes | after it | may be after it | success_once | "
+            "without those after it |\n|---|---|---|---|---|---|---|---|")
+    return "\n".join([head, *lines])
+
+
 def tables(evals: list[Evaluation], pickpart: dict[str, dict]) -> dict[str, str]:
     """Every table the results cover, by its block name (see the module docstring)."""
     out = {}
     for name, fn in (("main", lambda: _main_table(evals)), ("real-robot", lambda: _real_robot_table(evals)),
                      ("long-horizon", lambda: _long_horizon_table(evals)),
-                     ("articulated", lambda: _articulated_table(evals)), ("pick-part", lambda: _pick_part_table(pickpart))):
+                     ("articulated", lambda: _articulated_table(evals)), ("pick-part", lambda: _pick_part_table(pickpart)),
+                     ("late", lambda: late_table(evals))):
         table = fn()
         if table is not None:
             out[name] = table

@@ -197,3 +197,26 @@ def test_the_causes_table_sorts_failures_by_how_they_ended():
     table = causes_table(_task("StackWine-v1", flags))
     assert table.splitlines()[2] == ("| stack-wine | 7/9 | 1 / 1 / 1 | 1 | 1 | 2 | 70.0 / 40.0 (2) | 4.0 / 3.0 (2) | - | "
                                      "3.0 / 1.5 (2) |")
+
+
+def test_successes_past_the_time_limit_are_told_apart(tmp_path):
+    """Older JSONs counted a success at any step: the late table lists, per evaluation and task, the successes after
+    the task's limit (PhoneOnBase-v1: 400 steps; a key-frame reached after it) and those that may be (the episode
+    ran past it), and the rate without the first; an evaluation whose successes all came in time is not listed."""
+    root = tmp_path / "results"
+    (root / "old").mkdir(parents=True)
+    phone = _task("PhoneOnBase-v1", [dict(success=True)] * 4)
+    for ep, (length, place) in zip(phone["episodes"], [(300, 250), (450, 420), (450, 380), (390, 300)]):
+        ep.update(episode_len=length, keyframe_steps={"pick": 100, "place": place})
+    (root / "old" / "PhoneOnBase-v1.json").write_text(json.dumps(phone))
+    wine = _task("StackWine-v1", [dict(success=True)] * 2)
+    for ep in wine["episodes"]:
+        ep.update(episode_len=300, keyframe_steps={"place": 250})
+    (root / "old" / "StackWine-v1.json").write_text(json.dumps(wine))
+    evals, _ = load_results([str(root)])
+    table = tables(evals, {})["late"]
+    assert table.splitlines()[2:] == ["| old | phone-on-base | 400 | 4/4 | 1 | 1 | 100.0 | 75.0 |"]
+    for ep in phone["episodes"]:
+        ep["episode_len"] = min(ep["episode_len"], 400)  # (as eval records them now: capped at the limit)
+    (root / "old" / "PhoneOnBase-v1.json").write_text(json.dumps(phone))
+    assert "late" not in tables(load_results([str(root)])[0], {})
