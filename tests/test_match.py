@@ -452,12 +452,18 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
     with pytest.raises(UsageError, match="--grasp-settle is for a place planned from the first observation"):
         resolve(grasp_settle="on", reobserve=True)
     # the settled grasp is on by default where the task's objects turn in the hand and its demos record how (the mug
-    # tree, whose shipped demos have held poses), off elsewhere, with --reobserve and unrefined
-    assert resolve().grasp_settle == "off"
+    # tree, whose shipped demos have held poses), off elsewhere, with --reobserve and unrefined; the tasks' own default
+    # stays out of the label, as the contact registration's does
+    from ms_imagine.policies.loading import demo_policy, grasp_settles
+
     mug = ImaginePolicy.resolve(ImagineOptions(), "MugTree-v1")
-    assert mug.grasp_settle == "on" and ImaginePolicy.label(mug) == "imagine+demos+settle"
-    assert ImaginePolicy.resolve(ImagineOptions(grasp_settle="off"), "MugTree-v1").grasp_settle == "off"
-    assert ImaginePolicy.resolve(ImagineOptions(reobserve=True), "MugTree-v1").grasp_settle == "off"
+    assert mug.grasp_settle == "auto" and ImaginePolicy.label(mug) == "imagine+demos"
+    real_robot = demo_policy("--demos", mug.demos)
+    assert grasp_settles("auto", "MugTree-v1", real_robot) and not grasp_settles("off", "MugTree-v1", real_robot)
+    assert not grasp_settles("auto", "MugTree-v1", real_robot, reobserve=True)
+    assert not grasp_settles("auto", "PlugFlower-v1", real_robot)  # (the flower does not declare GRASP_SETTLES)
+    phone = resolve()
+    assert not grasp_settles(phone.grasp_settle, "PhoneOnBase-v1", demo_policy("--demos", phone.demos))
     assert ImaginePolicy.resolve(ImagineOptions(refine="none"), "MugTree-v1").grasp_settle == "off"
     with pytest.raises(UsageError, match="--demos .*no such file"):
         R.main(R.make_args(env_id="PhoneOnBase-v1", refine="demos", demos=str(tmp_path / "x.h5"), quiet=True))

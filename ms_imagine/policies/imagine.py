@@ -22,8 +22,7 @@ from ms_imagine.usage import UsageError, at_least
 from .base import Keyframe, KeyframePolicy
 from .loading import SHORTLIST
 
-__all__ = ["ImagineOptions", "ImaginePolicy", "ModelPolicy", "model_folder", "model_files", "flow_steps_of",
-           "task_refine_defaults"]
+__all__ = ["ImagineOptions", "ImaginePolicy", "ModelPolicy", "model_folder", "model_files", "flow_steps_of"]
 
 
 @dataclass
@@ -64,22 +63,6 @@ class ImagineOptions:
     demos' objects did when their fingers closed (where they settled differently, one render after the lift tells
     which way); off: for the object held rigidly as it lay; auto: on for the tasks whose objects turn in the hand
     (the mug tree: the task's GRASP_SETTLES) where the demo set records how its grasps settled"""
-
-
-def task_refine_defaults(options, env_id: str, demo_set) -> dict:
-    """The refinement's options a task decides where they are left to it (auto): the contact registration where its
-    placement varies (PLACEMENT_VARIES), the settled grasp where its objects turn in the hand (GRASP_SETTLES) and the
-    demo set records how they did, and not with --reobserve (which sees the object as held)."""
-    from ms_imagine.tasks.registry import task_class
-
-    from .loading import settles_by_default
-
-    out = {}
-    if options.refine_contact == "auto":
-        out["refine_contact"] = "on" if getattr(task_class(env_id), "PLACEMENT_VARIES", False) else "off"
-    if options.grasp_settle == "auto":
-        out["grasp_settle"] = "on" if settles_by_default(env_id, demo_set) and not options.reobserve else "off"
-    return out
 
 
 def model_folder(checkpoint: Optional[str], env_id: str, policy: str) -> str:
@@ -210,9 +193,12 @@ class ImaginePolicy(ModelPolicy):
             if demos is None:
                 raise UsageError(f"--refine demos needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{folder} has no {SHIPPED_DEMOS} beside its models")
-            demo_set = demo_policy("--demos", demos)
-            check_demos_cover("--demos", demos, demo_set, [env_id])
-            options = dataclasses.replace(options, **task_refine_defaults(options, env_id, demo_set))
+            check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
+            if options.refine_contact == "auto":
+                from ms_imagine.tasks.registry import task_class
+
+                varies = getattr(task_class(env_id), "PLACEMENT_VARIES", False)
+                options = dataclasses.replace(options, refine_contact="on" if varies else "off")
         elif options.refine == "auto":  # the refinement's options apply where auto refines; here it does not
             options = dataclasses.replace(options, refine_metric="pose", refine_average=False, grasp_settle="off",
                                           shortlist=SHORTLIST, refine_contact="off")
@@ -255,13 +241,16 @@ class ImaginePolicy(ModelPolicy):
 
     @classmethod
     def create(cls, options: ImagineOptions, env_id: str, seed: int) -> "ImaginePolicy":
-        from .loading import demo_policy, load_policy
+        from .loading import demo_policy, grasp_settles, load_policy
 
         demos = demo_policy("--demos", options.demos) if options.refine == "demos" else None
         model = load_policy(options.checkpoint, seed, options.flow_steps, options.refine, "imagine", required=False,
                             demos=demos, refine_metric=options.refine_metric, refine_average=options.refine_average,
                             shortlist=options.shortlist, refine_contact=options.refine_contact == "on")
-        return cls(model, options)
+        policy = cls(model, options)
+        policy.grasp_settle = demos is not None and grasp_settles(options.grasp_settle, env_id, demos,
+                                                                  options.reobserve)
+        return policy
 
     def demo_count(self, env_id: str) -> Optional[int]:
         """Refined by demos: the demos of env_id it registers to (the models' own where that set is theirs)."""

@@ -132,12 +132,18 @@ def check_demos_cover(flag: str, path: str, demos, env_ids) -> None:
                          f"give a training set with demos of every task evaluated")
 
 
-def settles_by_default(env_id: str, demos) -> bool:
-    """--grasp-settle auto: whether the task's objects turn in the hand (its GRASP_SETTLES) and the demo set
-    (a MatchPolicy) records how its grasps settled."""
+def grasp_settles(choice: str, env_id: str, demos, reobserve: bool = False) -> bool:
+    """Whether the place is planned for the grasp as it settled (--grasp-settle ``choice``): on; or auto where the
+    task's objects turn in the hand (its GRASP_SETTLES), the demo set (a MatchPolicy) records how its grasps settled,
+    and the place is planned from the first observation (no --reobserve). Decided per task when the policy is
+    created, so auto, the tasks' own default, stays out of the policy's label and title, as --refine-contact auto
+    does."""
     from ms_imagine.tasks.registry import task_class
 
-    return bool(getattr(task_class(env_id), "GRASP_SETTLES", False)) and demos.knows_settling(env_id)
+    if choice != "auto":
+        return choice == "on"
+    return (not reobserve and bool(getattr(task_class(env_id), "GRASP_SETTLES", False))
+            and demos.knows_settling(env_id))
 
 
 def settling_warnings(demos, env_id: str) -> list[str]:

@@ -49,7 +49,7 @@ class MatchPolicyRun(KeyframePolicy):
 
     @classmethod
     def resolve(cls, options: MatchOptions, env_id: str) -> MatchOptions:
-        from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy, settles_by_default, shipped_models
+        from .loading import SHIPPED_DEMOS, check_demos_cover, demo_policy, shipped_models
 
         at_least("--candidates", options.candidates, 1)
         at_least("--shortlist", options.shortlist, 0)
@@ -61,10 +61,7 @@ class MatchPolicyRun(KeyframePolicy):
                 raise UsageError(f"--policy match needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{env_id} ships no demo set")
             demos = str(shipped)
-        demo_set = demo_policy("--demos", demos)
-        check_demos_cover("--demos", demos, demo_set, [env_id])
-        if options.grasp_settle == "auto":
-            options = dataclasses.replace(options, grasp_settle="on" if settles_by_default(env_id, demo_set) else "off")
+        check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
         return dataclasses.replace(options, demos=demos)
 
     @classmethod
@@ -83,7 +80,11 @@ class MatchPolicyRun(KeyframePolicy):
     def create(cls, options: MatchOptions, env_id: str, seed: int) -> "MatchPolicyRun":
         from .loading import demo_policy
 
-        return cls(demo_policy("--demos", options.demos), options)  # (deterministic: the seed has no use)
+        from .loading import grasp_settles
+
+        policy = cls(demo_policy("--demos", options.demos), options)  # (deterministic: the seed has no use)
+        policy.grasp_settle = grasp_settles(options.grasp_settle, env_id, policy.demos)
+        return policy
 
     def predict_pick(self, P_b, instruction: str) -> Keyframe:
         return self.demos.predict_pick(P_b, instruction, candidates=self.options.candidates,
