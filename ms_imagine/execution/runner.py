@@ -11,10 +11,10 @@ planned), builds a fresh executor around the cycle's placement and runs pick, th
 gets there, or :class:`Choices` (candidates, best first): a grasp whose pre-pick or pick cannot be planned gives way to
 its 180-degree twin (``grasp_twins``) and then to the next candidate, and a preplace that cannot be planned, or one
 from which the place cannot be, to the next preplace candidate. Before the pick, where the preplace can say where it
-would go for each grasp (``Choices.for_grasp``), a grasp from which no preplace candidate can be reached gives way to one from which one can
-(``ExecConfig.rank_by_reach``). A stage that still cannot be planned ends the episode: the result's ``failed_stage``
-names it (suffixed "_k" after cycle 0); an exception inside the planner does the same as "error: ...". Nothing
-raises for planning failures.
+would go for each grasp (``Choices.for_grasp``), a grasp from which no preplace candidate can be reached gives way
+to one from which one can (``ExecConfig.rank_by_reach``). A stage that still cannot be planned ends the episode: the
+result's ``failed_stage`` names it (suffixed "_k" after cycle 0); an exception inside the planner does the same as
+"error: ...". Nothing raises for planning failures.
 """
 
 from __future__ import annotations
