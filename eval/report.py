@@ -62,9 +62,9 @@ class Args:
     seed in these results (a JSON or a folder of them) in its success, failed stage or key-frame steps"""
 
 
-# the row order of the labels eval records (each policy's label of its options: "+" eval --refine, then
-# --refine-average and --grasp-settle where they were on; another label sorts after these), and the titles of older
-# JSONs, which record none
+# the row order of the labels eval records (each policy's label of its options: "+" eval --refine; older JSONs also
+# name --refine-average and --grasp-settle where they were on; another label sorts after these), and the titles of
+# older JSONs, which record none
 POLICY_ORDER = ("imagine", "imagine+demos", "imagine+demos+average+settle", "imagine+icp", "pose", "match", "expert")
 POLICY_NAMES = {"imagine": "Imagination Policy (ms-imagine)",
                 "imagine+demos": "Imagination Policy, refined by the demos (ms-imagine)",

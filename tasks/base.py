@@ -203,6 +203,10 @@ class ImagineTaskEnv(BaseEnv):
     """whether the held object turns in the hand as the fingers close, enough to miss the place (a mug by its handle):
     a policy that reuses a demo's place then plans it for the object settled as the demo's did (eval's
     --grasp-settle auto, where the demo set records how its grasps settled)"""
+    TIGHT_PLACE: bool = False
+    """whether the place leaves under a millimetre of clearance (a plug's prongs in their holes), finer than one
+    demo's registration: a policy that reuses demos' places then averages those of the demos that agree (eval's
+    --refine-average auto)"""
     EXEC_CONFIG: ExecConfig = ExecConfig()
     """how the key-frames are executed (ms_imagine.execution), for the expert and every agent alike"""
 

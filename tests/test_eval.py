@@ -118,8 +118,7 @@ def test_unknown_env_id_is_a_clear_error(tmp_path):
 def test_refine_auto_snaps_the_shipped_models_to_their_demos(tmp_path):
     """--refine auto (the default), for each task: models with their training demos beside them (demos.h5: the
     shipped ones) are refined by them, so `-e all` runs every task as `-e ID` would; models without, or --refine
-    none, are not; --demos chooses the demos. No "auto" is left but the settled grasp's, and the flow steps are the
-    checkpoints'."""
+    none, are not; --demos chooses the demos. No "auto" is left, and the flow steps are the checkpoints'."""
     from ms_imagine.policies.imagine import ImagineOptions, ImaginePolicy
 
     shipped = str(L.CHECKPOINT_DIR / "rlbench" / L.SHIPPED_DEMOS)
@@ -132,9 +131,7 @@ def test_refine_auto_snaps_the_shipped_models_to_their_demos(tmp_path):
         out = {}
         for e in R.resolve_env_ids(env_id):
             o = ImaginePolicy.resolve(ImagineOptions(**kw), e)
-            # (--grasp-settle auto is decided when the policy is created: it needs the task's demos, see test_match)
-            left = {k: v for k, v in vars(o).items() if k != "grasp_settle"}
-            assert o.flow_steps == 20 and "auto" not in left.values(), o
+            assert o.flow_steps == 20 and "auto" not in vars(o).values(), o
             out[e] = (o.refine, o.demos)
         return out
 

@@ -434,7 +434,7 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
     with pytest.raises(UsageError, match="--refine-metric is for --refine demos"):
         resolve(refine="none", refine_metric="chamfer")
     with pytest.raises(UsageError, match="--refine-average is for --refine demos"):
-        resolve(checkpoint=str(own), refine="none", refine_average=True)
+        resolve(checkpoint=str(own), refine="none", refine_average="on")
     with pytest.raises(UsageError, match="--refine-contact is for --refine demos"):
         resolve(refine="none", refine_contact="on")
     # the contact registration is on by default where the task says its placement varies (the mug tree's branches)
@@ -442,22 +442,27 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
     assert ImaginePolicy.resolve(ImagineOptions(), "MugTree-v1").refine_contact == "on"
     assert ImaginePolicy.resolve(ImagineOptions(refine="none"), "MugTree-v1").refine_contact == "off"
     # with --refine auto the refinement's options apply where it refines: so -e all takes them as -e ID does
-    assert resolve(refine_average=True).refine_average and resolve(grasp_settle="on").grasp_settle == "on"
-    unrefined = ImaginePolicy.resolve(ImagineOptions(refine_average=True, grasp_settle="on", refine_contact="on"),
+    assert resolve(refine_average="on").refine_average == "on" and resolve(grasp_settle="on").grasp_settle == "on"
+    unrefined = ImaginePolicy.resolve(ImagineOptions(refine_average="on", grasp_settle="on", refine_contact="on"),
                                       "PickPart-v1")
-    assert unrefined.refine == "none" and not unrefined.refine_average and unrefined.grasp_settle == "off"
+    assert unrefined.refine == "none" and unrefined.refine_average == "off" and unrefined.grasp_settle == "off"
     assert unrefined.refine_contact == "off"
     with pytest.raises(UsageError, match="--grasp-settle is for --refine demos; this is --refine none"):
         resolve(refine="none", grasp_settle="on")
     with pytest.raises(UsageError, match="--grasp-settle is for a place planned from the first observation"):
         resolve(grasp_settle="on", reobserve=True)
     # the settled grasp is on by default where the task's objects turn in the hand and its demos record how (the mug
-    # tree, whose shipped demos have held poses), off elsewhere, with --reobserve and unrefined; the tasks' own default
-    # stays out of the label, as the contact registration's does
+    # tree and the charger, whose shipped demos have held poses), off elsewhere, with --reobserve and unrefined; the
+    # averaged place is on where the place is tight (the charger); the tasks' own defaults stay out of the label, as
+    # the contact registration's does, so `-e all` is one evaluation
     from ms_imagine.policies.loading import demo_policy, grasp_settles
 
     mug = ImaginePolicy.resolve(ImagineOptions(), "MugTree-v1")
-    assert mug.grasp_settle == "auto" and ImaginePolicy.label(mug) == "imagine+demos"
+    assert (mug.grasp_settle, mug.refine_average, ImaginePolicy.label(mug)) == ("on", "off", "imagine+demos")
+    charger = ImaginePolicy.resolve(ImagineOptions(), "PlugChargerInPowerSupply-v1")
+    assert (charger.grasp_settle, charger.refine_average, ImaginePolicy.label(charger)) == ("on", "on", "imagine+demos")
+    assert ImaginePolicy.resolve(ImagineOptions(reobserve=True), "MugTree-v1").grasp_settle == "off"
+    assert (resolve().grasp_settle, resolve().refine_average) == ("off", "off")
     real_robot = demo_policy("--demos", mug.demos)
     assert grasp_settles("auto", "MugTree-v1", real_robot) and not grasp_settles("off", "MugTree-v1", real_robot)
     assert not grasp_settles("auto", "MugTree-v1", real_robot, reobserve=True)

@@ -20,7 +20,7 @@ import tyro
 from ms_imagine.usage import UsageError, at_least
 
 from .base import Keyframe, KeyframePolicy
-from .loading import SHORTLIST
+from .loading import SHORTLIST, task_defaults
 
 __all__ = ["ImagineOptions", "ImaginePolicy", "ModelPolicy", "model_folder", "model_files", "flow_steps_of"]
 
@@ -40,9 +40,10 @@ class ImagineOptions:
     refine_metric: Literal["pose", "chamfer"] = "pose"
     """--refine demos: the distance to the imagined key-frame: pose (centroid + 5 cm per radian) or chamfer (blind
     to turns about an axis of symmetry)"""
-    refine_average: bool = False
-    """--refine demos: each place key-frame the mean of the demos that agree with the snapped one (an averaged
-    frame); with --refine auto, on the tasks it refines (as --refine-metric and --grasp-settle on)"""
+    refine_average: Literal["auto", "on", "off"] = "auto"
+    """--refine demos: on: each place key-frame the mean of the demos that agree with the snapped one (an averaged
+    frame); auto: on for the tasks whose place leaves under a millimetre of clearance (a plug's prongs: the task's
+    TIGHT_PLACE)"""
     refine_contact: Literal["auto", "on", "off"] = "auto"
     """--refine demos: on: register each demo's placement by its contact region (its points near where its object
     went), started where the imagination puts the object, not as a whole; auto: on for the tasks whose placement's
@@ -193,27 +194,24 @@ class ImaginePolicy(ModelPolicy):
             if demos is None:
                 raise UsageError(f"--refine demos needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{folder} has no {SHIPPED_DEMOS} beside its models")
-            check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
-            if options.refine_contact == "auto":
-                from ms_imagine.tasks.registry import task_class
-
-                varies = getattr(task_class(env_id), "PLACEMENT_VARIES", False)
-                options = dataclasses.replace(options, refine_contact="on" if varies else "off")
+            if options.grasp_settle == "on" and options.reobserve:
+                raise UsageError("--grasp-settle is for a place planned from the first observation; --reobserve sees "
+                                 "the object as held")
+            held = demo_policy("--demos", demos)
+            check_demos_cover("--demos", demos, held, [env_id])
+            options = dataclasses.replace(options, **task_defaults(options, env_id, held))
         elif options.refine == "auto":  # the refinement's options apply where auto refines; here it does not
-            options = dataclasses.replace(options, refine_metric="pose", refine_average=False, grasp_settle="off",
+            options = dataclasses.replace(options, refine_metric="pose", refine_average="off", grasp_settle="off",
                                           shortlist=SHORTLIST, refine_contact="off")
         else:
             for flag, given in (("--demos", demos is not None), ("--refine-metric", options.refine_metric != "pose"),
-                                ("--refine-average", options.refine_average),
+                                ("--refine-average", options.refine_average != "auto"),
                                 ("--refine-contact", options.refine_contact != "auto"),
                                 ("--shortlist", options.shortlist != SHORTLIST),
                                 ("--grasp-settle", options.grasp_settle != "auto")):
                 if given:
                     raise UsageError(f"{flag} is for --refine demos; this is --refine {refine}")
-            options = dataclasses.replace(options, refine_contact="off", grasp_settle="off")
-        if options.grasp_settle == "on" and options.reobserve:
-            raise UsageError("--grasp-settle is for a place planned from the first observation; --reobserve sees the "
-                             "object as held")
+            options = dataclasses.replace(options, refine_average="off", refine_contact="off", grasp_settle="off")
         return dataclasses.replace(options, checkpoint=folder, refine=refine, demos=demos, flow_steps=steps)
 
     @classmethod
@@ -223,9 +221,9 @@ class ImaginePolicy(ModelPolicy):
     @classmethod
     def label(cls, options: ImagineOptions) -> str:
         parts = ["imagine"] + ([options.refine] if options.refine != "none" else [])
-        # (the shortlist and the contact registration, a task's own default, are in the JSON's options, not here)
+        # (the shortlist and the precision options, each a task's own default, are in the JSON's options, not here:
+        # so `-e all` is one evaluation)
         parts += [name for name, on in (("chamfer", options.refine_metric != "pose"),
-                                        ("average", options.refine_average), ("settle", options.grasp_settle == "on"),
                                         ("reobserve", options.reobserve)) if on]
         return "+".join(parts)
 
@@ -234,23 +232,21 @@ class ImaginePolicy(ModelPolicy):
         design = design_of(options.checkpoint) if options.checkpoint is not None else []
         trained = (" with " + " and ".join(design)) if design else ""
         how = {"none": "", "icp": ", ICP-refined", "demos": ", refined by the demos"}[options.refine]
-        more = [name for name, on in (("averaged", options.refine_average), ("settled", options.grasp_settle == "on"),
-                                      ("re-observed", options.reobserve)) if on]
-        extra = (", " + " and ".join(more)) if more else ""
+        extra = ", re-observed" if options.reobserve else ""
         return f"Imagination Policy{trained}{how}{extra} (ms-imagine)"
 
     @classmethod
     def create(cls, options: ImagineOptions, env_id: str, seed: int) -> "ImaginePolicy":
-        from .loading import demo_policy, grasp_settles, load_policy
+        from .loading import demo_policy, load_policy
 
         demos = demo_policy("--demos", options.demos) if options.refine == "demos" else None
+        if demos is not None:  # (options not resolved for env_id: its own defaults)
+            options = dataclasses.replace(options, **task_defaults(options, env_id, demos))
         model = load_policy(options.checkpoint, seed, options.flow_steps, options.refine, "imagine", required=False,
-                            demos=demos, refine_metric=options.refine_metric, refine_average=options.refine_average,
-                            shortlist=options.shortlist, refine_contact=options.refine_contact == "on")
-        policy = cls(model, options)
-        policy.grasp_settle = demos is not None and grasp_settles(options.grasp_settle, env_id, demos,
-                                                                  options.reobserve)
-        return policy
+                            demos=demos, refine_metric=options.refine_metric,
+                            refine_average=options.refine_average == "on", shortlist=options.shortlist,
+                            refine_contact=options.refine_contact == "on")
+        return cls(model, options)
 
     def demo_count(self, env_id: str) -> Optional[int]:
         """Refined by demos: the demos of env_id it registers to (the models' own where that set is theirs)."""

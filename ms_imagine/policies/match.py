@@ -14,7 +14,7 @@ import numpy as np
 from ms_imagine.usage import UsageError, at_least
 
 from .base import Keyframe, KeyframePolicy
-from .loading import SHORTLIST
+from .loading import SHORTLIST, task_defaults
 
 __all__ = ["MatchOptions", "MatchPolicyRun"]
 
@@ -61,8 +61,9 @@ class MatchPolicyRun(KeyframePolicy):
                 raise UsageError(f"--policy match needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{env_id} ships no demo set")
             demos = str(shipped)
-        check_demos_cover("--demos", demos, demo_policy("--demos", demos), [env_id])
-        return dataclasses.replace(options, demos=demos)
+        held = demo_policy("--demos", demos)
+        check_demos_cover("--demos", demos, held, [env_id])
+        return dataclasses.replace(options, demos=demos, **task_defaults(options, env_id, held))
 
     @classmethod
     def files(cls, options: MatchOptions) -> list[Path]:
@@ -70,21 +71,19 @@ class MatchPolicyRun(KeyframePolicy):
 
     @classmethod
     def label(cls, options: MatchOptions) -> str:
-        return "match+settle" if options.grasp_settle == "on" else "match"
+        return "match"  # (the settled grasp, a task's own default, is in the JSON's options)
 
     @classmethod
     def title(cls, options: MatchOptions) -> str:
-        return "match policy" + (", settled" if options.grasp_settle == "on" else "") + " (ms-imagine)"
+        return "match policy (ms-imagine)"
 
     @classmethod
     def create(cls, options: MatchOptions, env_id: str, seed: int) -> "MatchPolicyRun":
         from .loading import demo_policy
 
-        from .loading import grasp_settles
-
-        policy = cls(demo_policy("--demos", options.demos), options)  # (deterministic: the seed has no use)
-        policy.grasp_settle = grasp_settles(options.grasp_settle, env_id, policy.demos)
-        return policy
+        demos = demo_policy("--demos", options.demos)
+        # (deterministic: the seed has no use; options not resolved for env_id: its own defaults)
+        return cls(demos, dataclasses.replace(options, **task_defaults(options, env_id, demos)))
 
     def predict_pick(self, P_b, instruction: str) -> Keyframe:
         return self.demos.predict_pick(P_b, instruction, candidates=self.options.candidates,
