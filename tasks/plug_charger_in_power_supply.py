@@ -106,6 +106,8 @@ class PlugChargerInPowerSupplyEnv(ImagineTaskEnv):
     PAPER = {"imagine": {1: 0.0, 5: 24.00, 10: 26.67}, "rpdiff": {10: 0.0}, "expert": 72.0}
     # an insertion into a socket: straight-line execution, the attached box grown 1 cm, the place line at half speed
     EXEC_CONFIG = ExecConfig(straight_lines=True, attach_margin=0.01, place_slow=2.0)
+    TIGHT_PLACE = True  # 0.25 mm a side around the prongs
+    GRASP_SETTLES = True  # the charger tilts 2.6 deg one way or the other in the hand as the fingers close
 
     INSTRUCTIONS = (
         "plug charger in power supply",
