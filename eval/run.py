@@ -238,12 +238,12 @@ def policy_record(cls, spec: str, options, digests: dict[Path, str]) -> dict:
     """What a result JSON says of its policy: enough to tell what produced it, and to run it again."""
     from importlib.metadata import version
 
-    from ms_imagine.policies.base import options_record
+    from ms_imagine.policies.base import options_record, recorded_path
 
     return dict(policy=spec, policy_label=cls.label(options), policy_title=cls.title(options),
                 policy_options=options_record(options),
                 paper_row=cls.paper_row, ms_imagine_version=version("ms-imagine"),
-                files={str(p): digests[p] for p in cls.files(options) if p in digests})
+                files={recorded_path(p): digests[p] for p in cls.files(options) if p in digests})
 
 
 def _binomial_se(p: float, n: int) -> float:

@@ -115,6 +115,22 @@ def test_unknown_env_id_is_a_clear_error(tmp_path):
         R.main(_args(tmp_path, env_id="Nope-v1"))
 
 
+def test_the_json_names_the_shipped_models_from_the_package_folder_on(tmp_path):
+    """A result JSON names no machine's folders for the shipped models and demos (two machines' JSONs agree); a
+    user's own path is recorded as given."""
+    from ms_imagine.policies.base import recorded_path
+    from ms_imagine.policies.imagine import ImagineOptions, ImaginePolicy
+
+    options = ImaginePolicy.resolve(ImagineOptions(), "PhoneOnBase-v1")
+    files = ImaginePolicy.files(options)
+    record = R.policy_record(ImaginePolicy, "imagine", options, {p: R.sha256(p) for p in files})
+    shipped = "ms_imagine/checkpoints/rlbench"
+    assert (record["policy_options"]["checkpoint"], record["policy_options"]["demos"]) == (shipped,
+                                                                                          f"{shipped}/demos.h5")
+    assert sorted(record["files"]) == [f"{shipped}/{name}" for name in ("demos.h5", "pick.pt", "place.pt")]
+    assert recorded_path(tmp_path / "mine") == str(tmp_path / "mine") and recorded_path("runs/x") == "runs/x"
+
+
 def test_refine_auto_snaps_the_shipped_models_to_their_demos(tmp_path):
     """--refine auto (the default), for each task: models with their training demos beside them (demos.h5: the
     shipped ones) are refined by them, so `-e all` runs every task as `-e ID` would; models without, or --refine

@@ -30,6 +30,7 @@ and whenever it runs, which parallel and resumed evaluations rely on.
 from __future__ import annotations
 
 import dataclasses
+import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ from typing import Any, ClassVar, Optional
 import numpy as np
 
 __all__ = ["Keyframe", "NoOptions", "EvalPolicy", "KeyframePolicy", "EpisodePolicy", "EpisodeResult", "options_record",
-           "episode_policy_seed"]
+           "recorded_path", "episode_policy_seed"]
 
 
 def episode_policy_seed(run_seed: int, env_seed: int) -> int:
@@ -167,10 +168,27 @@ class EpisodePolicy(EvalPolicy):
         ...
 
 
+_PACKAGE_DIR = Path(__file__).resolve().parent.parent  # the ms_imagine folder: its checkpoints ship the models
+
+
+def recorded_path(path: str | os.PathLike) -> str:
+    """A path as a result JSON records it: a file or folder of this package (its shipped models and demos) from the
+    package's folder on ("ms_imagine/checkpoints/rlbench"), so that a JSON names no machine's folders and two
+    machines' JSONs of the shipped models agree; any other path as given."""
+    if os.path.isabs(path):
+        try:
+            return str(Path(_PACKAGE_DIR.name) / Path(path).resolve().relative_to(_PACKAGE_DIR))
+        except ValueError:
+            pass
+    return str(path)
+
+
 def options_record(options) -> dict:
-    """The options as JSON values (paths as strings)."""
+    """The options as JSON values (paths as strings: recorded_path for absolute ones)."""
     out = {}
     for f in dataclasses.fields(options):
         v = getattr(options, f.name)
+        if isinstance(v, (str, Path)) and os.path.isabs(v):
+            v = recorded_path(v)
         out[f.name] = str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
     return out
