@@ -19,7 +19,7 @@ test-end-to-end: setup
 quickstart: setup
 	$(CLI) quickstart
 
-# make bench [SECTIONS="experts match poses frames shipped pickpart flow-steps demo-table pose-table place-long step-profile rest-data rest-train rest-table rest-demos rest-refine confirm reproduce ema throughput demo-scaling demo-refine demo-refine-proxy demo-refine-precise canon canon-table report"]
+# make bench [SECTIONS="experts match poses frames shipped pickpart flow-steps demo-table pose-table place-long step-profile rest-data rest-train rest-table rlbench-demos rest-demos rest-refine confirm reproduce ema throughput demo-scaling demo-refine demo-refine-proxy demo-refine-precise canon canon-table report"]
 # (default: experts match poses shipped pickpart flow-steps step-profile report; .ci/bench says what each one runs)
 bench: setup
 	bash .ci/bench $(SECTIONS)
