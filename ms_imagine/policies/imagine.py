@@ -63,7 +63,7 @@ class ImagineOptions:
     """--refine demos (without --reobserve): on: plan the place for the object settled in the hand as the grasp's
     demos' objects did when their fingers closed (where they settled differently, one render after the lift tells
     which way); off: for the object held rigidly as it lay; auto: on for the tasks whose objects turn in the hand
-    (the mug tree: the task's GRASP_SETTLES) where the demo set records how its grasps settled"""
+    (the mug tree and the charger: the task's GRASP_SETTLES) where the demo set records how its grasps settled"""
 
 
 def model_folder(checkpoint: Optional[str], env_id: str, policy: str) -> str:
@@ -197,9 +197,9 @@ class ImaginePolicy(ModelPolicy):
             if options.grasp_settle == "on" and options.reobserve:
                 raise UsageError("--grasp-settle is for a place planned from the first observation; --reobserve sees "
                                  "the object as held")
-            held = demo_policy("--demos", demos)
-            check_demos_cover("--demos", demos, held, [env_id])
-            options = dataclasses.replace(options, **task_defaults(options, env_id, held))
+            demo_set = demo_policy("--demos", demos)
+            check_demos_cover("--demos", demos, demo_set, [env_id])
+            options = dataclasses.replace(options, **task_defaults(options, env_id, demo_set))
         elif options.refine == "auto":  # the refinement's options apply where auto refines; here it does not
             options = dataclasses.replace(options, refine_metric="pose", refine_average="off", grasp_settle="off",
                                           shortlist=SHORTLIST, refine_contact="off")

@@ -61,9 +61,9 @@ class MatchPolicyRun(KeyframePolicy):
                 raise UsageError(f"--policy match needs --demos (a training set from `ms-imagine demos convert`): "
                                  f"{env_id} ships no demo set")
             demos = str(shipped)
-        held = demo_policy("--demos", demos)
-        check_demos_cover("--demos", demos, held, [env_id])
-        return dataclasses.replace(options, demos=demos, **task_defaults(options, env_id, held))
+        demo_set = demo_policy("--demos", demos)
+        check_demos_cover("--demos", demos, demo_set, [env_id])
+        return dataclasses.replace(options, demos=demos, **task_defaults(options, env_id, demo_set))
 
     @classmethod
     def files(cls, options: MatchOptions) -> list[Path]:
