@@ -455,7 +455,9 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
     # tree and the charger, whose shipped demos have held poses), off elsewhere, with --reobserve and unrefined; the
     # averaged place is on where the place is tight (the charger); the tasks' own defaults stay out of the label, as
     # the contact registration's does, so `-e all` is one evaluation
-    from ms_imagine.policies.loading import demo_policy, grasp_settles
+    from types import SimpleNamespace
+
+    from ms_imagine.policies.loading import demo_policy, task_defaults
 
     mug = ImaginePolicy.resolve(ImagineOptions(), "MugTree-v1")
     assert (mug.grasp_settle, mug.refine_average, ImaginePolicy.label(mug)) == ("on", "off", "imagine+demos")
@@ -464,11 +466,14 @@ def test_eval_refine_demos_needs_the_demos(tmp_path):
     assert ImaginePolicy.resolve(ImagineOptions(reobserve=True), "MugTree-v1").grasp_settle == "off"
     assert (resolve().grasp_settle, resolve().refine_average) == ("off", "off")
     real_robot = demo_policy("--demos", mug.demos)
-    assert grasp_settles("auto", "MugTree-v1", real_robot) and not grasp_settles("off", "MugTree-v1", real_robot)
-    assert not grasp_settles("auto", "MugTree-v1", real_robot, reobserve=True)
-    assert not grasp_settles("auto", "PlugFlower-v1", real_robot)  # (the flower does not declare GRASP_SETTLES)
-    phone = resolve()
-    assert not grasp_settles(phone.grasp_settle, "PhoneOnBase-v1", demo_policy("--demos", phone.demos))
+
+    def settles(env_id, demos=real_robot, **kw):
+        return task_defaults(ImagineOptions(**kw), env_id, demos).get("grasp_settle")
+
+    assert settles("MugTree-v1") == "on" and settles("MugTree-v1", reobserve=True) == "off"
+    assert settles("PlugFlower-v1") == "off"  # (the flower does not declare GRASP_SETTLES)
+    assert settles("MugTree-v1", demos=SimpleNamespace(knows_settling=lambda env_id: False)) == "off"  # no held poses
+    assert settles("MugTree-v1", grasp_settle="off") is None  # (forced: left as given)
     assert ImaginePolicy.resolve(ImagineOptions(refine="none"), "MugTree-v1").grasp_settle == "off"
     with pytest.raises(UsageError, match="--demos .*no such file"):
         R.main(R.make_args(env_id="PhoneOnBase-v1", refine="demos", demos=str(tmp_path / "x.h5"), quiet=True))

@@ -132,28 +132,19 @@ def check_demos_cover(flag: str, path: str, demos, env_ids) -> None:
                          f"give a training set with demos of every task evaluated")
 
 
-def grasp_settles(choice: str, env_id: str, demos, reobserve: bool = False) -> bool:
-    """Whether the place is planned for the grasp as it settled (--grasp-settle ``choice``): on; or auto where the
-    task's objects turn in the hand (its GRASP_SETTLES), the demo set (a MatchPolicy) records how its grasps settled,
-    and the place is planned from the first observation (no --reobserve)."""
-    from ms_imagine.tasks.registry import task_class
-
-    if choice != "auto":
-        return choice == "on"
-    return (not reobserve and bool(getattr(task_class(env_id), "GRASP_SETTLES", False))
-            and demos.knows_settling(env_id))
-
-
 def task_defaults(options, env_id: str, demos) -> dict:
     """The options of a policy refined by ``demos`` (a MatchPolicy) that auto leaves to the task, decided for
     ``env_id`` as "on" / "off": the contact registration (the task's PLACEMENT_VARIES), the averaged place
-    (TIGHT_PLACE) and the settled grasp (grasp_settles). Those the options lack (the match policy's) are left out."""
+    (TIGHT_PLACE), and the settled grasp where the task's objects turn in the hand (GRASP_SETTLES), the demo set
+    records how its grasps settled and the place is planned from the first observation (no --reobserve). Those the
+    options lack (the match policy's) are left out."""
     from ms_imagine.tasks.registry import task_class
 
     task = task_class(env_id)
     auto = {"refine_contact": lambda: getattr(task, "PLACEMENT_VARIES", False),
             "refine_average": lambda: getattr(task, "TIGHT_PLACE", False),
-            "grasp_settle": lambda: grasp_settles("auto", env_id, demos, getattr(options, "reobserve", False))}
+            "grasp_settle": lambda: (not getattr(options, "reobserve", False) and getattr(task, "GRASP_SETTLES", False)
+                                     and demos.knows_settling(env_id))}
     return {name: "on" if decide() else "off" for name, decide in auto.items()
             if getattr(options, name, None) == "auto"}
 
